@@ -1,0 +1,95 @@
+"""Offline batch correction: a recording in, the live pipeline's output out, byte for byte.
+
+Raw records (topic ``<raw_prefix>/<sensor>``) are pushed into one SensorPipeline per sensor at
+their recorded arrival time; each sensor ticks on its own grid ``anchor + k/rate`` (anchor = its
+first arrival), exactly as the daemon ticks on its monotonic clock. A tick at time τ includes
+every frame that arrived at or before τ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+from edge import config, frame, topology
+from edge.errors import FrameError
+from edge.pipeline import SensorPipeline
+from edge.recording import Record
+
+
+@dataclass
+class Sensor:
+    """A sensor's pipeline and its place on the output grid."""
+
+    pipe: SensorPipeline
+    anchor: float
+    k: int = 0
+
+    def at(self, k: int, rate: float) -> float:
+        return self.anchor + k / rate
+
+
+@dataclass
+class Stats:
+    """What a run did: frames in and out, and drops by reason."""
+
+    frames_in: int = 0
+    frames_out: int = 0
+    dropped: Counter[str] = field(default_factory=Counter)
+    errors: list[str] = field(default_factory=list)
+
+
+def sensor_of(topic: str, prefix: str) -> str | None:
+    """``<prefix>/<sensor>`` → sensor name, else None."""
+    head, sep, name = topic.rpartition("/")
+    return name if sep and head == prefix and name else None
+
+
+def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = None
+        ) -> Iterator[Record]:
+    """Yield corrected records for ``records`` (sorted by time first if they are not)."""
+    stats = stats if stats is not None else Stats()
+    pc, dc = cfg.pipeline, cfg.daemon
+    rate = pc.rate
+    sensors: dict[str, Sensor] = {}
+    raw = sorted(records, key=lambda r: r.t)
+
+    def emit_until(limit: float, inclusive: bool) -> Iterator[Record]:
+        for name, s in sorted(sensors.items()):
+            while True:
+                tau = s.at(s.k, rate)
+                if tau > limit or (tau == limit and not inclusive):
+                    break
+                out = s.pipe.tick(tau)
+                if out is None:  # idle: jump the grid to the next arrival
+                    s.k = max(s.k + 1, math.ceil((limit - s.anchor) * rate - 1e-9))
+                    break
+                s.k += 1
+                stats.frames_out += 1
+                yield Record(tau, f"{dc.corrected_prefix}/{name}",
+                             frame.serialize(out).decode("ascii"))
+
+    for rec in raw:
+        name = sensor_of(rec.topic, dc.raw_prefix)
+        if name is None:
+            continue
+        yield from emit_until(rec.t, inclusive=False)
+        stats.frames_in += 1
+        try:
+            fr = frame.parse(rec.payload, max_bodies=pc.max_bodies)
+        except FrameError as exc:
+            stats.dropped[exc.reason] += 1
+            stats.errors.append(f"t={rec.t:.3f} {rec.topic}: {exc}")
+            continue
+        s = sensors.get(name)
+        topo = topology.get(fr.topology)
+        if s is None or s.pipe.topo is not topo:
+            s = Sensor(SensorPipeline(pc, topo), rec.t)
+            sensors[name] = s
+        reason = s.pipe.push(fr, rec.t)
+        if reason:
+            stats.dropped[reason] += 1
+    end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
+    yield from emit_until(end, inclusive=True)

@@ -1,0 +1,271 @@
+"""One TOML file → one tree of frozen dataclasses. Every default lives here, once.
+
+``load(path)`` validates the whole file before anything starts: an unknown key, a wrong type or
+a value out of range raises ConfigError naming ``section.key``, the bad value and what is
+accepted. ``with_overrides(cfg, {"pipeline.rate": "30"})`` returns a new validated tree (used by
+``edge tune`` and command-line options). ``example()`` renders the commented example file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from edge import atomic
+from edge.errors import ConfigError
+
+DEFAULT_PATH = Path("/etc/edge/edge.toml")
+
+
+def _f(default: Any, doc: str, lo: float | None = None, hi: float | None = None,
+       choices: tuple[str, ...] = ()) -> Any:
+    """A config field: default, one line of prose, and the accepted range or choices."""
+    return field(default=default, metadata={"doc": doc, "lo": lo, "hi": hi, "choices": choices})
+
+
+@dataclass(frozen=True)
+class Broker:
+    """The embedded broker (``edge broker``, ``edge run``)."""
+
+    backend: str = _f("amqtt", "broker implementation", choices=("amqtt", "mosquitto"))
+    host: str = _f("0.0.0.0", "address the listeners bind to")
+    port: int = _f(1883, "MQTT over TCP port", 1, 65535)
+    ws_port: int = _f(9001, "MQTT over WebSockets port; 0 turns the listener off", 0, 65535)
+    max_message_bytes: int = _f(65536, "largest PUBLISH accepted, bytes", 1024, 16_777_216)
+    max_connections: int = _f(200, "most clients at once", 1, 100_000)
+    keepalive_max: int = _f(60, "longest keep-alive a client may ask for, s", 5, 3600)
+    stall_seconds: float = _f(5.0, "drop a client whose send buffer stays full this long, s",
+                              0.5, 600.0)
+    mosquitto_bin: str = _f("mosquitto", "the mosquitto executable (backend mosquitto)")
+
+
+@dataclass(frozen=True)
+class Mqtt:
+    """How the daemon and the client commands reach the broker."""
+
+    host: str = _f("localhost", "broker host name or address")
+    port: int = _f(1883, "broker TCP port", 1, 65535)
+    username: str = _f("", "user name; empty connects anonymously")
+    password: str = _f("", "password for username")
+    keepalive: int = _f(15, "MQTT keep-alive, s", 2, 3600)
+    client_id: str = _f("", "client id prefix; empty picks edge-<role>-<pid>")
+
+
+@dataclass(frozen=True)
+class Daemon:
+    """The correction daemon (``edge correct``)."""
+
+    raw_prefix: str = _f("skeleton/raw", "raw frames arrive on <raw_prefix>/<sensor>")
+    corrected_prefix: str = _f("skeleton/corrected",
+                               "corrected frames go to <corrected_prefix>/<sensor>")
+    status_interval: float = _f(1.0, "seconds between retained edge/status updates", 0.1, 3600.0)
+    max_sensors: int = _f(16, "most sensors served at once; more are dropped and counted", 1, 1024)
+    log_every: float = _f(10.0, "at most one log line per drop reason per this many s", 0.0, 3600.0)
+
+
+@dataclass(frozen=True)
+class Pipeline:
+    """The correction pipeline; every key can be changed live with ``edge tune``."""
+
+    method: str = _f("edge", "edge's pipeline, or the paper's method as published",
+                     choices=("edge", "paper"))
+    rate: float = _f(60.0, "output frames per second per sensor", 1.0, 500.0)
+    timeout: float = _f(0.5, "a body silent this long is sent once as lost, s", 0.05, 60.0)
+    max_bodies: int = _f(6, "most bodies per frame", 1, 64)
+    window: int = _f(5, "average fit: accepted bone lengths in the moving average", 1, 1000)
+    tolerance: float = _f(0.05, "average fit: relative bone-length deviation allowed", 0.0, 1.0)
+    bone_tolerance: float = _f(0.01, "edge: relative deviation from the learned bone length",
+                               0.0, 1.0)
+    bone_halflife: float = _f(3.0, "edge: half-life of the learned bone lengths, s", 0.01, 3600.0)
+    process_noise: float = _f(6.0, "Kalman: white-acceleration density, m²/s³", 1e-6, 1e4)
+    adapt_speed: float = _f(1.0, "edge: process noise grows as (speed/adapt_speed)², m/s; 0 off",
+                            0.0, 100.0)
+    noise_tracked: float = _f(0.008, "measurement noise of a tracked joint, m (1 σ)", 1e-5, 1.0)
+    noise_inferred: float = _f(0.04, "measurement noise of an inferred joint, m (1 σ)", 1e-5, 1.0)
+    noise_estimated: float = _f(0.06, "measurement noise of an estimated joint, m (1 σ)",
+                                1e-5, 1.0)
+    gate: float = _f(5.0, "edge: reject a measurement this many σ off the prediction; 0 off",
+                     0.0, 1000.0)
+    gate_reset: int = _f(4, "edge: accept again after this many rejections in a row", 1, 1000)
+    max_predict: float = _f(0.1, "longest prediction past the newest frame, s", 0.0, 2.0)
+    lead: float = _f(0.0, "extra prediction ahead of the estimated capture time, s", -1.0, 1.0)
+    torso_noise: float = _f(0.4, "process-noise factor for torso joints", 0.0, 100.0)
+    head_noise: float = _f(0.6, "process-noise factor for the neck and head", 0.0, 100.0)
+    arm_noise: float = _f(1.0, "process-noise factor for elbows and wrists", 0.0, 100.0)
+    hand_noise: float = _f(1.5, "process-noise factor for hands, tips and thumbs", 0.0, 100.0)
+    leg_noise: float = _f(0.8, "process-noise factor for knees and ankles", 0.0, 100.0)
+    foot_noise: float = _f(0.8, "process-noise factor for feet", 0.0, 100.0)
+
+
+@dataclass(frozen=True)
+class Http:
+    """The web viewer's HTTP listener."""
+
+    enabled: bool = _f(True, "serve the viewer")
+    host: str = _f("0.0.0.0", "address the HTTP listener binds to")
+    port: int = _f(8080, "HTTP port", 1, 65535)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; one instance is passed down, never a global."""
+
+    broker: Broker = field(default_factory=Broker)
+    mqtt: Mqtt = field(default_factory=Mqtt)
+    daemon: Daemon = field(default_factory=Daemon)
+    pipeline: Pipeline = field(default_factory=Pipeline)
+    http: Http = field(default_factory=Http)
+
+
+SECTIONS = {f.name: typing.get_type_hints(Config)[f.name] for f in dataclasses.fields(Config)}
+
+
+def _accepts(f: dataclasses.Field[Any], kind: type) -> str:
+    md = f.metadata
+    if md["choices"]:
+        return "one of " + ", ".join(repr(c) for c in md["choices"])
+    if kind is bool:
+        return "true or false"
+    if md["lo"] is not None:
+        return f"{kind.__name__} from {md['lo']:g} to {md['hi']:g}"
+    return kind.__name__
+
+
+def _coerce(key: str, f: dataclasses.Field[Any], kind: type, value: Any) -> Any:
+    """Check one value against its field; strings (from the CLI) are parsed first."""
+    if isinstance(value, str) and kind is not str:
+        text = value.strip().lower()
+        try:
+            if kind is bool:
+                if text not in ("true", "false", "1", "0", "yes", "no", "on", "off"):
+                    raise ValueError
+                value = text in ("true", "1", "yes", "on")
+            else:
+                value = kind(text)
+        except ValueError:
+            raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}") from None
+    ok = isinstance(value, kind) and not (kind is not bool and isinstance(value, bool))
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value, ok = float(value), True
+    if not ok:
+        raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}")
+    md = f.metadata
+    if md["choices"] and value not in md["choices"]:
+        raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}")
+    if md["lo"] is not None and not (md["lo"] <= value <= md["hi"]):
+        raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}")
+    return value
+
+
+def _section(name: str, cls: type[Any], table: Any, base: Any) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{name}] must be a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in table.items():
+        if key not in fields:
+            raise ConfigError(f"unknown key {name}.{key}; known: {', '.join(fields)}")
+        values[key] = _coerce(f"{name}.{key}", fields[key], hints[key], value)
+    return dataclasses.replace(base, **values)
+
+
+def from_dict(data: dict[str, Any], base: Config | None = None) -> Config:
+    """Validate a parsed TOML document on top of ``base`` (defaults when None)."""
+    cfg = base or Config()
+    updates = {}
+    for name, table in data.items():
+        if name not in SECTIONS:
+            raise ConfigError(f"unknown section [{name}]; known: {', '.join(SECTIONS)}")
+        updates[name] = _section(name, SECTIONS[name], table, getattr(cfg, name))
+    return dataclasses.replace(cfg, **updates)
+
+
+def with_overrides(cfg: Config, pairs: dict[str, Any]) -> Config:
+    """Apply ``{"section.key": value}`` overrides (strings parsed), all or nothing."""
+    nested: dict[str, dict[str, Any]] = {}
+    for dotted, value in pairs.items():
+        name, sep, key = dotted.partition(".")
+        if not sep:
+            raise ConfigError(f"{dotted!r}: expected section.key, e.g. pipeline.rate")
+        nested.setdefault(name, {})[key] = value
+    return from_dict(nested, cfg)
+
+
+def resolve_path(path: str | os.PathLike[str] | None) -> Path | None:
+    """``--config`` beats ``EDGE_CONFIG`` beats /etc/edge/edge.toml (used only if it exists)."""
+    if path:
+        return Path(path)
+    env = os.environ.get("EDGE_CONFIG")
+    if env:
+        return Path(env)
+    return DEFAULT_PATH if DEFAULT_PATH.exists() else None
+
+
+def load(path: str | os.PathLike[str] | None = None) -> Config:
+    """Load and validate the config file (see ``resolve_path``); defaults when there is none."""
+    p = resolve_path(path)
+    if p is None:
+        return Config()
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {p}: {exc}") from None
+    return from_dict(data)
+
+
+def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """The tree as plain nested dicts (for ``edge config show`` and edge/info)."""
+    return dataclasses.asdict(cfg)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def dumps(cfg: Config, *, commented: bool = False, only_changed: bool = False) -> str:
+    """Render TOML: every key with a line of prose; ``commented`` gives the example file."""
+    default = Config()
+    out = []
+    for name, cls in SECTIONS.items():
+        section, base = getattr(cfg, name), getattr(default, name)
+        lines = []
+        for f in dataclasses.fields(cls):
+            value = getattr(section, f.name)
+            if only_changed and value == getattr(base, f.name):
+                continue
+            lines.append(f"# {f.metadata['doc']}")
+            lines.append(f"{'# ' if commented else ''}{f.name} = {_toml_value(value)}")
+        if lines:
+            doc = (cls.__doc__ or "").strip().splitlines()[0]
+            out.append(f"# {doc}\n[{name}]\n" + "\n".join(lines))
+    return "\n\n".join(out) + "\n"
+
+
+def example() -> str:
+    """The example config: every key commented out at its default."""
+    head = "# edge configuration. Every key is shown at its default; uncomment to change.\n\n"
+    return head + dumps(Config(), commented=True)
+
+
+def save_overrides(path: Path, pairs: dict[str, Any]) -> Config:
+    """Validate ``pairs`` on top of the file at ``path`` and rewrite it atomically.
+
+    The file keeps only keys that differ from the defaults (plus a header); comments in a
+    hand-edited file are not preserved.
+    """
+    cfg = with_overrides(load(path) if path.exists() else Config(), pairs)
+    text = "# edge configuration, written by edge. Keys not shown are at their defaults.\n\n"
+    atomic.write_text(path, text + dumps(cfg, only_changed=True))
+    return cfg

@@ -1,0 +1,118 @@
+"""Recordings: JSON Lines, one MQTT message a line.
+
+``{"t": <arrival or emission time, s>, "topic": "skeleton/raw/<sensor>", "payload": "<SKEL/1>"}``
+
+Readers name the file and line of a bad record; writers flush every line, so an interrupted
+recording ends on a whole line, and ``atomic_writer`` publishes a file only once it is complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+from edge.errors import RecordingError
+
+
+@dataclass(frozen=True)
+class Record:
+    """One message: time (s), topic and SKEL/1 payload text."""
+
+    t: float
+    topic: str
+    payload: str
+
+    def to_json(self) -> str:
+        return json.dumps({"t": round(self.t, 6), "topic": self.topic, "payload": self.payload},
+                          separators=(",", ":"))
+
+
+def parse_line(line: str, where: str) -> Record:
+    """Decode one JSON line; ``where`` (``file:line``) goes into the error message."""
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{where}: not JSON ({exc.msg})") from None
+    if not isinstance(obj, dict):
+        raise RecordingError(f"{where}: expected an object with t, topic, payload")
+    t, topic, payload = obj.get("t"), obj.get("topic"), obj.get("payload")
+    if not isinstance(t, (int, float)) or isinstance(t, bool):
+        raise RecordingError(f"{where}: t must be a number, got {t!r}")
+    if not isinstance(topic, str) or not isinstance(payload, str):
+        raise RecordingError(f"{where}: topic and payload must be strings")
+    return Record(float(t), topic, payload)
+
+
+def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Iterator[Record]:
+    """Yield the records of a file in order. With ``errors`` given, bad lines are noted there
+    and skipped (a truncated last line, say); without it the first bad line raises."""
+    name = str(path)
+    try:
+        fh = open(path, encoding="utf-8")  # noqa: SIM115 - closed by the with below
+    except OSError as exc:
+        raise RecordingError(f"{name}: {exc.strerror}") from None
+    with fh:
+        for lineno, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                yield parse_line(line, f"{name}:{lineno}")
+            except RecordingError as exc:
+                if errors is None:
+                    raise
+                errors.append(str(exc))
+
+
+class Writer:
+    """Append records to an open text stream, one flushed line each."""
+
+    def __init__(self, fh: IO[str]) -> None:
+        self.fh = fh
+        self.count = 0
+
+    def write(self, record: Record) -> None:
+        self.fh.write(record.to_json() + "\n")
+        self.fh.flush()
+        self.count += 1
+
+    def write_all(self, records: Iterable[Record]) -> int:
+        for r in records:
+            self.fh.write(r.to_json() + "\n")
+            self.count += 1
+        self.fh.flush()
+        return self.count
+
+
+@contextlib.contextmanager
+def atomic_writer(path: str | os.PathLike[str]) -> Iterator[Writer]:
+    """A Writer on a temporary file that replaces ``path`` (fsynced) only on success."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            yield Writer(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def appender(path: str | os.PathLike[str]) -> Iterator[Writer]:
+    """A Writer that appends line by line (live recording) and fsyncs on close."""
+    with open(path, "a", encoding="utf-8") as fh:
+        try:
+            yield Writer(fh)
+        finally:
+            fh.flush()
+            os.fsync(fh.fileno())

@@ -1,0 +1,101 @@
+"""A bank of constant-velocity Kalman filters, one per joint coordinate, over all joints at once.
+
+State per joint: position ``x (…,J,3)`` m and velocity ``v (…,J,3)`` m/s. The three axes share
+one 2×2 covariance per joint, stored as ``P (…,J,3) = (P_pp, P_pv, P_vv)``, because they share
+the motion model and an isotropic measurement noise: the 6-state filter splits exactly into
+three identical 2-state filters (Bar-Shalom, *Estimation with Applications to Tracking*, §6.3).
+
+Motion model over a step dt with white acceleration of density q (m²/s³):
+    F = [[1, dt], [0, 1]],  Q = q [[dt³/3, dt²/2], [dt²/2, dt]].
+The procedural form ``predict``/``innovation``/``update`` is the reference; ``KalmanBank`` is a
+thin class over it (a test checks both agree, and that both agree with a per-joint 6-state
+filter written with plain matrices).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+Array = npt.NDArray[np.float64]
+Mask = npt.NDArray[np.bool_]
+
+
+def predict(x: Array, v: Array, P: Array, dt: Array | float, q: Array
+            ) -> tuple[Array, Array, Array]:
+    """Propagate by ``dt`` (s, scalar or (…,)) under process noise ``q`` (…,J).
+
+    x = x + v dt;  P = F P Fᵀ + Q.
+    """
+    dt = np.asarray(dt, dtype=np.float64)[..., None]  # (…,1) against (…,J)
+    pp, pv, vv = P[..., 0], P[..., 1], P[..., 2]
+    x = x + v * dt[..., None]
+    dt2 = dt * dt
+    out = np.empty_like(P)
+    out[..., 0] = pp + 2.0 * dt * pv + dt2 * vv + q * dt2 * dt / 3.0
+    out[..., 1] = pv + dt * vv + q * dt2 / 2.0
+    out[..., 2] = vv + q * dt
+    return x, v, out
+
+
+def innovation(x: Array, P: Array, z: Array, r2: Array) -> tuple[Array, Array, Array]:
+    """Residual ``y = z - x`` (…,J,3), its variance ``S = P_pp + r²`` (…,J) per axis, and the
+    squared Mahalanobis distance ``d² = |y|² / S`` (…,J), χ² with 3 degrees of freedom."""
+    y = z - x
+    S = P[..., 0] + r2
+    d2 = np.einsum("...d,...d->...", y, y) / S
+    return y, S, d2
+
+
+def update(x: Array, v: Array, P: Array, y: Array, S: Array, use: Mask
+           ) -> tuple[Array, Array, Array]:
+    """Measurement update where ``use`` (…,J); elsewhere the prediction stands.
+
+    K = P Hᵀ S⁻¹ with H = [1, 0];  x = x + K y;  P = (I − K H) P.
+    """
+    k0 = np.where(use, P[..., 0] / S, 0.0)
+    k1 = np.where(use, P[..., 1] / S, 0.0)
+    x = x + k0[..., None] * y
+    v = v + k1[..., None] * y
+    out = np.empty_like(P)
+    out[..., 0] = (1.0 - k0) * P[..., 0]
+    out[..., 1] = (1.0 - k0) * P[..., 1]
+    out[..., 2] = P[..., 2] - k1 * P[..., 1]
+    return x, v, out
+
+
+def initial(z: Array, r2: Array, vel_var: float = 1.0) -> tuple[Array, Array, Array]:
+    """A filter started at measurement ``z`` (…,J,3): P = diag(r², vel_var), zero velocity."""
+    P = np.zeros(z.shape[:-1] + (3,))
+    P[..., 0] = r2
+    P[..., 2] = vel_var
+    return z.copy(), np.zeros_like(z), P
+
+
+class KalmanBank:
+    """Filters for S slots × J joints; rows are addressed by slot index arrays."""
+
+    def __init__(self, slots: int, joints: int) -> None:
+        self.x = np.zeros((slots, joints, 3))
+        self.v = np.zeros((slots, joints, 3))
+        self.P = np.zeros((slots, joints, 3))
+
+    def start(self, rows: npt.NDArray[np.intp], z: Array, r2: Array) -> None:
+        """Start the filters of ``rows`` at measurements ``z`` (K,J,3)."""
+        self.x[rows], self.v[rows], self.P[rows] = initial(z, r2)
+
+    def predict(self, rows: npt.NDArray[np.intp], dt: Array, q: Array) -> None:
+        self.x[rows], self.v[rows], self.P[rows] = predict(
+            self.x[rows], self.v[rows], self.P[rows], dt, q)
+
+    def innovation(self, rows: npt.NDArray[np.intp], z: Array, r2: Array
+                   ) -> tuple[Array, Array, Array]:
+        return innovation(self.x[rows], self.P[rows], z, r2)
+
+    def update(self, rows: npt.NDArray[np.intp], y: Array, S: Array, use: Mask) -> None:
+        self.x[rows], self.v[rows], self.P[rows] = update(
+            self.x[rows], self.v[rows], self.P[rows], y, S, use)
+
+    def extrapolate(self, rows: npt.NDArray[np.intp], h: Array) -> Array:
+        """Positions ``h`` (K,) seconds ahead, without changing the filters: x + v h."""
+        return self.x[rows] + self.v[rows] * h[:, None, None]
