@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import sys
+import threading
 from typing import Any
 
 import click
@@ -75,6 +77,162 @@ def clean(ctx: click.Context, src: str, dst: str, rate: float | None, method: st
     drops = ", ".join(f"{k} {v}" for k, v in sorted(stats.dropped.items())) or "none"
     click.echo(f"{src}: {stats.frames_in} raw frames in, {stats.frames_out} corrected out "
                f"at {cfg.pipeline.rate:g} Hz; dropped: {drops}; bad lines: {len(errors)}")
+
+def mqtt_options(fn: Any) -> Any:
+    """--host/--port/--user/--password, also from EDGE_HOST, EDGE_PORT, EDGE_USER, EDGE_PASSWORD."""
+    fn = click.option("--password", envvar="EDGE_PASSWORD", default=None,
+                      help="Password [EDGE_PASSWORD].")(fn)
+    fn = click.option("--user", envvar="EDGE_USER", default=None, help="User [EDGE_USER].")(fn)
+    fn = click.option("--port", "mqtt_port", envvar="EDGE_PORT", type=int, default=None,
+                      help="Broker port [EDGE_PORT] (default: mqtt.port, 1883).")(fn)
+    return click.option("--host", "mqtt_host", envvar="EDGE_HOST", default=None,
+                        help="Broker host [EDGE_HOST] (default: mqtt.host).")(fn)
+
+
+def mqtt_overrides(mqtt_host: str | None, mqtt_port: int | None, user: str | None,
+                   password: str | None) -> dict[str, Any]:
+    """The mqtt.* overrides for the connection options."""
+    return {"mqtt.host": mqtt_host, "mqtt.port": mqtt_port, "mqtt.username": user,
+            "mqtt.password": password}
+
+
+def setup_logging(name: str, verbose: bool = False) -> None:
+    """Journal under systemd, stderr otherwise (edge.service decides)."""
+    from edge import service
+
+    service.setup_logging(name, logging.DEBUG if verbose else logging.INFO)
+
+
+@cli.command()
+@mqtt_options
+@click.option("-v", "--verbose", is_flag=True, help="Debug logging.")
+@click.pass_context
+def correct(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, user: str | None,
+            password: str | None, verbose: bool) -> None:
+    """Run the correction daemon against a broker (default localhost:1883)."""
+    from edge import daemon, supervise
+
+    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    setup_logging("edge-correct", verbose)
+    path = config.resolve_path(ctx.find_root().params.get("config_path"))
+    d = daemon.Daemon(cfg, path)
+    stop = threading.Event()
+    supervise.install_signals(stop)
+    threading.Thread(target=lambda: (stop.wait(), d.stop()), daemon=True,
+                     name="signal-watch").start()
+    sys.exit(d.run())
+
+
+def _listen_options(fn: Any) -> Any:
+    fn = click.option("--http-port", type=int, default=None, help="Viewer HTTP port.")(fn)
+    fn = click.option("--ws-port", type=int, default=None,
+                      help="MQTT-over-WebSockets port (0: off).")(fn)
+    fn = click.option("--port", type=int, default=None, help="MQTT TCP port (default 1883).")(fn)
+    fn = click.option("--host", default=None, help="Listen address (default 0.0.0.0).")(fn)
+    return click.option("--backend", type=click.Choice(["amqtt", "mosquitto"]), default=None,
+                        help="Broker implementation.")(fn)
+
+
+def _appliance(ctx: click.Context, backend: str | None, host: str | None, port: int | None,
+               ws_port: int | None, http_port: int | None) -> tuple[config.Config, list[Any]]:
+    from edge import supervise
+
+    cfg = load_config(ctx, {"broker.backend": backend, "broker.host": host, "broker.port": port,
+                            "broker.ws_port": ws_port, "http.port": http_port})
+    b = cfg.broker
+    cpath = ctx.find_root().params.get("config_path")
+    broker_args = ["broker", "--backend", b.backend, "--host", b.host, "--port", str(b.port),
+                   "--ws-port", str(b.ws_port)]
+    local = "127.0.0.1" if b.host in ("0.0.0.0", "::", "") else b.host
+    children = [
+        supervise.Child("broker", supervise.edge_argv(cpath, *broker_args)),
+        supervise.Child("correct", supervise.edge_argv(cpath, "correct", "--host", local,
+                                                       "--port", str(b.port))),
+    ]
+    return cfg, children
+
+
+@cli.command()
+@_listen_options
+@click.pass_context
+def run(ctx: click.Context, backend: str | None, host: str | None, port: int | None,
+        ws_port: int | None, http_port: int | None) -> None:
+    """The appliance: the broker and the correction daemon, supervised."""
+    from edge import supervise
+
+    setup_logging("edge-run")
+    cfg, children = _appliance(ctx, backend, host, port, ws_port, http_port)
+    stop = threading.Event()
+    supervise.install_signals(stop)
+    local = children[1].argv[-3]
+    sys.exit(supervise.supervise(children, stop, (local, cfg.broker.port)))
+
+
+@cli.command()
+@_listen_options
+@click.option("--bodies", type=click.IntRange(1, 6), default=2, show_default=True,
+              help="People the sensor stand-in shows.")
+@click.option("--sensor", default="demo", show_default=True, help="Stand-in sensor name.")
+@click.option("--sensor-rate", type=click.FloatRange(1, 120), default=30.0, show_default=True,
+              help="Raw frames per second from the stand-in.")
+@click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
+@click.pass_context
+def demo(ctx: click.Context, backend: str | None, host: str | None, port: int | None,
+         ws_port: int | None, http_port: int | None, bodies: int, sensor: str,
+         sensor_rate: float, duration: float | None) -> None:
+    """The appliance plus a built-in sensor stand-in: no hardware needed."""
+    from edge import mqtt, supervise
+    from edge import sensor as standin
+
+    setup_logging("edge-demo")
+    cfg, children = _appliance(ctx, backend, host, port, ws_port, http_port)
+    local = children[1].argv[-3]
+    stop = threading.Event()
+    supervise.install_signals(stop)
+    topic = f"{cfg.daemon.raw_prefix}/{sensor}"
+
+    def sensor_loop() -> None:
+        if not supervise.wait_port(local, cfg.broker.port, 20.0):
+            return
+        client = mqtt.client(config.Mqtt(host=local, port=cfg.broker.port), "standin")
+        client.connect(local, cfg.broker.port)
+        client.loop_start()
+        supervise.wait_port(local, cfg.broker.port, 1.0)
+        standin.run(client, topic, bodies=bodies, rate=sensor_rate, duration=duration,
+                    stop=stop)
+        client.loop_stop()
+        client.disconnect()
+        if duration is not None:
+            stop.set()
+
+    addr = supervise.lan_address()
+    click.echo(f"edge demo: {bodies} bodies at {sensor_rate:g} Hz on {topic}; corrected at "
+               f"{cfg.pipeline.rate:g} Hz on {cfg.daemon.corrected_prefix}/{sensor}")
+    click.echo("subscribe from another terminal with:")
+    click.echo(f"  mosquitto_sub -h {addr} -p {cfg.broker.port} "
+               f"-t '{cfg.daemon.corrected_prefix}/{sensor}' -v")
+    click.echo(f"  edge watch --host {addr} --port {cfg.broker.port}")
+    if cfg.http.enabled:
+        click.echo(f"  viewer: http://{addr}:{cfg.http.port}/")
+    threading.Thread(target=sensor_loop, name="stand-in", daemon=True).start()
+    sys.exit(supervise.supervise(children, stop, (local, cfg.broker.port)))
+
+
+@cli.command()
+@mqtt_options
+@click.option("--topic", default=None, help="Topic filter (default: every corrected sensor).")
+@click.option("--once", is_flag=True, help="Print one summary after --duration and exit.")
+@click.option("--duration", type=float, default=None, help="Stop after this many seconds.")
+@click.pass_context
+def watch(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, user: str | None,
+          password: str | None, topic: str | None, once: bool, duration: float | None) -> None:
+    """Show each corrected stream's rate, bodies and joint states, updating in place."""
+    from edge import watch as watching
+
+    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    code = watching.watch(cfg, topic or f"{cfg.daemon.corrected_prefix}/+", once=once,
+                          duration=duration)
+    sys.exit(code)
 
 
 @cli.group("import")

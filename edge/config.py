@@ -65,6 +65,8 @@ class Daemon:
                                "corrected frames go to <corrected_prefix>/<sensor>")
     status_interval: float = _f(1.0, "seconds between retained edge/status updates", 0.1, 3600.0)
     max_sensors: int = _f(16, "most sensors served at once; more are dropped and counted", 1, 1024)
+    mirror_raw: bool = _f(True, "republish each valid raw frame on <corrected_prefix>/<sensor>/raw "
+                          "so read-only viewers can overlay it")
     log_every: float = _f(10.0, "at most one log line per drop reason per this many s", 0.0, 3600.0)
 
 
@@ -138,6 +140,7 @@ def _accepts(f: dataclasses.Field[Any], kind: type) -> str:
 
 def _coerce(key: str, f: dataclasses.Field[Any], kind: type, value: Any) -> Any:
     """Check one value against its field; strings (from the CLI) are parsed first."""
+    given = value
     if isinstance(value, str) and kind is not str:
         text = value.strip().lower()
         try:
@@ -148,17 +151,17 @@ def _coerce(key: str, f: dataclasses.Field[Any], kind: type, value: Any) -> Any:
             else:
                 value = kind(text)
         except ValueError:
-            raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}") from None
+            raise ConfigError(f"{key} = {given!r}: expected {_accepts(f, kind)}") from None
     ok = isinstance(value, kind) and not (kind is not bool and isinstance(value, bool))
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value, ok = float(value), True
     if not ok:
-        raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}")
+        raise ConfigError(f"{key} = {given!r}: expected {_accepts(f, kind)}")
     md = f.metadata
     if md["choices"] and value not in md["choices"]:
-        raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}")
+        raise ConfigError(f"{key} = {given!r}: expected {_accepts(f, kind)}")
     if md["lo"] is not None and not (md["lo"] <= value <= md["hi"]):
-        raise ConfigError(f"{key} = {value!r}: expected {_accepts(f, kind)}")
+        raise ConfigError(f"{key} = {given!r}: expected {_accepts(f, kind)}")
     return value
 
 

@@ -1,0 +1,346 @@
+"""The correction daemon (``edge correct``): raw frames in over MQTT, 60 Hz corrected frames out.
+
+One thread runs everything: ``client.loop(timeout)`` waits for the broker's data until the next
+output tick (messages are stamped on arrival with the monotonic clock), then every sensor's
+pipeline ticks and its frame is published, QoS 0, not retained. Output timing therefore comes
+from the monotonic clock, never from input; a stale frame is never queued (there is no queue).
+
+Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out, plus the validated
+raw frame mirrored on ``<corrected_prefix>/<sensor>/raw``; retained ``edge/info`` and
+``edge/status`` (will: offline); requests on ``edge/control`` (docs/topics.md).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import paho.mqtt.client as paho
+
+from edge import FORMAT, __version__, config, frame, mqtt, service, topology
+from edge.errors import ConfigError, FrameError
+from edge.pipeline import SensorPipeline
+
+log = logging.getLogger("edge.correct")
+
+INFO_TOPIC = "edge/info"
+STATUS_TOPIC = "edge/status"
+CONTROL_TOPIC = "edge/control"
+OFFLINE = json.dumps({"state": "offline", "online": False})
+
+
+@dataclass
+class Sensor:
+    """One sensor's pipeline and its counters."""
+
+    pipe: SensorPipeline
+    frames_in: int = 0
+    frames_out: int = 0
+    last_arrival: float = 0.0
+    unsent: float | None = None  # arrival of the newest frame not yet in an output frame
+    rates: tuple[float, float] = (0.0, 0.0)
+    counted: tuple[int, int] = (0, 0)
+
+
+@dataclass
+class Drops:
+    """Frames dropped by reason, logged at most once per ``every`` seconds per reason."""
+
+    every: float
+    counts: Counter[str] = field(default_factory=Counter)
+    logged: dict[str, tuple[float, int]] = field(default_factory=dict)
+
+    def add(self, reason: str, where: str, detail: str, now: float) -> None:
+        self.counts[reason] += 1
+        last, count = self.logged.get(reason, (-math.inf, 0))
+        if now - last >= self.every:
+            more = self.counts[reason] - count - 1
+            extra = f" ({more} more since the last report)" if more > 0 else ""
+            log.warning("dropped %s frame from %s: %s%s", reason, where, detail, extra,
+                        extra={"reason": reason, "sensor": where})
+            self.logged[reason] = (now, self.counts[reason])
+
+
+class Daemon:
+    """The correction daemon. ``run()`` blocks until ``stop()`` (or a signal handler) is called."""
+
+    def __init__(self, cfg: config.Config, config_path: Path | None = None) -> None:
+        self.cfg = cfg
+        self.config_path = config_path
+        self.sensors: dict[str, Sensor] = {}
+        self.drops = Drops(cfg.daemon.log_every)
+        self.latency: deque[float] = deque(maxlen=2048)  # s, arrival → first output with it
+        self.stop_event = threading.Event()
+        self.connected = False
+        self.subscribed = False
+        self.started = time.monotonic()
+        self.client = mqtt.client(cfg.mqtt, "correct")
+        self.client.will_set(STATUS_TOPIC, OFFLINE, qos=1, retain=True)
+        self.client.on_connect = self._on_connect
+        self.client.on_disconnect = self._on_disconnect
+        self.client.on_subscribe = self._on_subscribe
+        self.client.on_message = self._on_message
+        self.backoff = mqtt.Backoff()
+        self._grid: tuple[float, int] | None = None
+
+    # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
+    def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
+                    ) -> None:
+        if rc.is_failure:
+            log.error("broker %s:%d refused the connection: %s", self.cfg.mqtt.host,
+                      self.cfg.mqtt.port, rc)
+            return
+        self.connected = True
+        self.backoff.reset()
+        dc = self.cfg.daemon
+        client.subscribe([(f"{dc.raw_prefix}/+", 0), (CONTROL_TOPIC, 0)])
+        self._publish_info()
+        log.info("connected to %s:%d", self.cfg.mqtt.host, self.cfg.mqtt.port)
+
+    def _on_subscribe(self, _c: paho.Client, _u: Any, _mid: int, codes: Any, _p: Any) -> None:
+        if any(getattr(c, "is_failure", False) for c in codes):
+            log.error("broker refused a subscription: %s", codes)
+            return
+        if not self.subscribed:
+            self.subscribed = True
+            service.ready()
+        self._publish_status()
+
+    def _on_disconnect(self, _c: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
+                       ) -> None:
+        if self.connected:
+            log.warning("lost the broker %s:%d: %s", self.cfg.mqtt.host, self.cfg.mqtt.port, rc)
+        self.connected = False
+
+    def _on_message(self, _c: paho.Client, _u: Any, msg: paho.MQTTMessage) -> None:
+        now = time.monotonic()
+        if msg.topic == CONTROL_TOPIC:
+            self._control(msg.payload)
+            return
+        dc, pc = self.cfg.daemon, self.cfg.pipeline
+        name = msg.topic[len(dc.raw_prefix) + 1:]
+        try:
+            fr = frame.parse(msg.payload, max_bodies=pc.max_bodies)
+        except FrameError as exc:
+            self.drops.add(exc.reason, name, str(exc), now)
+            return
+        sensor = self.sensors.get(name)
+        topo = topology.get(fr.topology)
+        if sensor is None or sensor.pipe.topo is not topo:
+            if sensor is None and len(self.sensors) >= dc.max_sensors:
+                self.drops.add("too_many_sensors", name, f"limit {dc.max_sensors}", now)
+                return
+            sensor = Sensor(SensorPipeline(pc, topo))
+            self.sensors[name] = sensor
+            log.info("new sensor %s (%s)", name, topo.name, extra={"sensor": name})
+        reason = sensor.pipe.push(fr, now)
+        if reason:
+            self.drops.add(reason, name, f"seq={fr.seq} t={fr.t}", now)
+            return
+        sensor.frames_in += 1
+        sensor.last_arrival = now
+        if sensor.unsent is None:
+            sensor.unsent = now
+        if dc.mirror_raw:
+            self.client.publish(f"{dc.corrected_prefix}/{name}/raw", msg.payload, qos=0)
+
+    # -- control -------------------------------------------------------------------------
+    def _control(self, payload: bytes) -> None:
+        """``{"id", "cmd": "show"|"tune", "set": {key: value}, "persist": bool, "reply_to"}``."""
+        try:
+            req = json.loads(payload)
+            if not isinstance(req, dict):
+                raise ValueError("request must be a JSON object")
+        except ValueError as exc:
+            log.warning("bad control request: %s", exc)
+            return
+        reply_to = req.get("reply_to") or f"{CONTROL_TOPIC}/reply"
+        answer: dict[str, Any] = {"id": req.get("id"), "status": "ok", "data": None,
+                                  "error": None}
+        try:
+            cmd = req.get("cmd")
+            if cmd == "show":
+                answer["data"] = config.to_dict(self.cfg)["pipeline"]
+            elif cmd == "tune":
+                pairs = req.get("set")
+                if not isinstance(pairs, dict) or not pairs:
+                    raise ConfigError("tune needs a non-empty object 'set' of key: value")
+                pairs = {(k if "." in k else f"pipeline.{k}"): v for k, v in pairs.items()}
+                bad = [k for k in pairs if not k.startswith("pipeline.")]
+                if bad:
+                    raise ConfigError(f"{bad[0]}: only pipeline keys can be tuned live")
+                new = config.with_overrides(self.cfg, pairs)
+                if req.get("persist", True) and self.config_path is not None:
+                    config.save_overrides(self.config_path, pairs)
+                self.apply(new)
+                answer["data"] = config.to_dict(self.cfg)["pipeline"]
+            else:
+                raise ConfigError(f"unknown cmd {cmd!r}; expected 'show' or 'tune'")
+        except (ConfigError, OSError) as exc:
+            answer.update(status="error", error=str(exc))
+        self.client.publish(str(reply_to), json.dumps(answer), qos=0)
+
+    def apply(self, cfg: config.Config) -> None:
+        """Switch to new pipeline parameters live: state and output continue."""
+        rate_changed = cfg.pipeline.rate != self.cfg.pipeline.rate
+        self.cfg = cfg
+        for s in self.sensors.values():
+            s.pipe.configure(cfg.pipeline)
+        if rate_changed:
+            self._grid = None
+        self._publish_info()
+        log.info("pipeline settings changed: %s",
+                 config.dumps(cfg, only_changed=True).count("\n") // 2)
+
+    # -- publishing ----------------------------------------------------------------------
+    def info(self) -> dict[str, Any]:
+        cfg = self.cfg
+        dc = cfg.daemon
+        return {
+            "name": "edge",
+            "version": __version__,
+            "format": FORMAT,
+            "rate": cfg.pipeline.rate,
+            "topics": {
+                "raw": f"{dc.raw_prefix}/+",
+                "corrected": f"{dc.corrected_prefix}/+",
+                "raw_mirror": f"{dc.corrected_prefix}/+/raw",
+                "status": STATUS_TOPIC,
+                "control": CONTROL_TOPIC,
+                "info": INFO_TOPIC,
+            },
+            "listeners": {"mqtt": cfg.broker.port, "ws": cfg.broker.ws_port,
+                          "http": cfg.http.port if cfg.http.enabled else 0},
+            "states": {"T": "tracked", "I": "inferred", "F": "fitted", "E": "estimated",
+                       "N": "not tracked"},
+            "pipeline": config.to_dict(cfg)["pipeline"],
+            "topologies": {n: topology.get(n).describe() for n in topology.names()},
+        }
+
+    def _publish_info(self) -> None:
+        self.client.publish(INFO_TOPIC, json.dumps(self.info()), qos=1, retain=True)
+
+    def status(self, now: float | None = None) -> dict[str, Any]:
+        """The live summary published on edge/status (and shown by ``edge status``)."""
+        now = time.monotonic() if now is None else now
+        lat = np.array(self.latency) * 1000.0
+        pct = ({"p50": round(float(np.percentile(lat, 50)), 2),
+                "p99": round(float(np.percentile(lat, 99)), 2)} if len(lat) else {})
+        sensors = {
+            name: {"bodies": s.pipe.active, "in_hz": round(s.rates[0], 2),
+                   "out_hz": round(s.rates[1], 2), "frames_in": s.frames_in,
+                   "frames_out": s.frames_out, "topology": s.pipe.topo.name}
+            for name, s in sorted(self.sensors.items())
+        }
+        return {
+            "state": "online",
+            "online": True,
+            "version": __version__,
+            "uptime": round(now - self.started, 1),
+            "connected": self.connected,
+            "sensors": sensors,
+            "bodies": sum(s["bodies"] for s in sensors.values()),
+            "in_hz": round(sum(s.rates[0] for s in self.sensors.values()), 2),
+            "out_hz": round(sum(s.rates[1] for s in self.sensors.values()), 2),
+            "dropped": dict(sorted(self.drops.counts.items())),
+            "latency_ms": pct,
+            "rate": self.cfg.pipeline.rate,
+            "method": self.cfg.pipeline.method,
+        }
+
+    def _publish_status(self) -> None:
+        if self.connected:
+            self.client.publish(STATUS_TOPIC, json.dumps(self.status()), qos=1, retain=True)
+
+    def _update_rates(self, dt: float) -> None:
+        for s in self.sensors.values():
+            n_in, n_out = s.counted
+            s.rates = ((s.frames_in - n_in) / dt, (s.frames_out - n_out) / dt)
+            s.counted = (s.frames_in, s.frames_out)
+
+    # -- the loop ------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """One output tick: every sensor's corrected frame for ``now``."""
+        prefix = self.cfg.daemon.corrected_prefix
+        for name, s in list(self.sensors.items()):
+            out = s.pipe.tick(now)
+            if out is None:
+                if not s.pipe.active and now - s.last_arrival > 60.0:
+                    del self.sensors[name]  # a sensor gone for a minute is forgotten
+                continue
+            if self.connected:
+                self.client.publish(f"{prefix}/{name}", frame.serialize(out), qos=0)
+            s.frames_out += 1
+            if s.unsent is not None:
+                self.latency.append(now - s.unsent)
+                s.unsent = None
+
+    def _connect(self) -> None:
+        m = self.cfg.mqtt
+        try:
+            self.client.connect(m.host, m.port, keepalive=m.keepalive)
+        except OSError as exc:
+            wait = self.backoff.next()
+            log.warning("cannot reach broker %s:%d (%s); retrying in %.1f s", m.host, m.port,
+                        exc.strerror or exc, wait)
+            self.stop_event.wait(wait)
+
+    def run(self) -> int:
+        """Serve until stopped. Returns the process exit code."""
+        status_due = time.monotonic()
+        rates_at = time.monotonic()
+        socket_open = False
+        while not self.stop_event.is_set():
+            if not socket_open:
+                self._connect()
+                socket_open = self.client.socket() is not None
+                continue
+            now = time.monotonic()
+            rate = self.cfg.pipeline.rate
+            if self._grid is None:
+                self._grid = (now, 1)
+            start, k = self._grid
+            due = start + k / rate
+            if now < due:
+                rc = self.client.loop(timeout=min(due - now, 0.05))
+                if rc != paho.MQTT_ERR_SUCCESS:
+                    socket_open = False
+                    self.connected = False
+                    self.stop_event.wait(self.backoff.next())
+                continue
+            self.tick(now)
+            service.watchdog()
+            behind = math.floor((now - start) * rate) + 1  # skip missed ticks, never burst
+            self._grid = (start, max(k + 1, behind))
+            if now >= status_due:
+                self._update_rates(max(now - rates_at, 1e-3))
+                rates_at = now
+                status_due = now + self.cfg.daemon.status_interval
+                self._publish_status()
+                st = self.status(now)
+                service.status(f"{len(self.sensors)} sensors, {st['bodies']} bodies, "
+                               f"in {st['in_hz']:.0f} Hz, out {st['out_hz']:.0f} Hz")
+        return self._shutdown()
+
+    def _shutdown(self) -> int:
+        service.stopping()
+        if self.connected:
+            info = self.client.publish(STATUS_TOPIC, OFFLINE, qos=1, retain=True)
+            deadline = time.monotonic() + 1.0
+            while not info.is_published() and time.monotonic() < deadline:
+                self.client.loop(timeout=0.05)
+            self.client.disconnect()
+            self.client.loop(timeout=0.1)
+        log.info("stopped")
+        return 0
+
+    def stop(self) -> None:
+        self.stop_event.set()

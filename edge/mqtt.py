@@ -1,0 +1,49 @@
+"""paho-mqtt clients made the same way everywhere: MQTT 3.1.1, TCP_NODELAY, credentials, ids."""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+from typing import Any
+
+import paho.mqtt.client as paho
+
+from edge import config
+
+
+def client(cfg: config.Mqtt, role: str, transport: str = "tcp") -> paho.Client:
+    """A paho client for ``role`` (``correct``, ``status``…), not yet connected.
+
+    TCP_NODELAY is set on the socket: without it Nagle's algorithm holds small publishes back
+    by 25–33 ms (shared/notes/brokers.md).
+    """
+    prefix = cfg.client_id or f"edge-{role}"
+    cid = f"{prefix}-{os.getpid()}-{random.randrange(1 << 16):04x}"
+    c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=cid,
+                    protocol=paho.MQTTv311, transport=transport)  # type: ignore[arg-type]
+    if cfg.username:
+        c.username_pw_set(cfg.username, cfg.password or None)
+
+    def nodelay(_c: paho.Client, _u: Any, sock: Any) -> None:
+        if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    c.on_socket_open = nodelay
+    return c
+
+
+class Backoff:
+    """Capped exponential backoff with full jitter: wait U(base, min(cap, base·2ⁿ)) s."""
+
+    def __init__(self, base: float = 0.25, cap: float = 10.0, seed: int | None = None) -> None:
+        self.base, self.cap, self.n = base, cap, 0
+        self.rng = random.Random(seed)
+
+    def next(self) -> float:
+        top = min(self.cap, self.base * (2.0 ** self.n))
+        self.n += 1
+        return self.rng.uniform(self.base, max(self.base, top))
+
+    def reset(self) -> None:
+        self.n = 0

@@ -1,0 +1,117 @@
+"""SKEL/1: parser errors name the line and problem; the serializer round-trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from edge import frame, topology
+from edge.errors import FrameError
+
+J = topology.get().n_joints
+
+
+def _body(i: str, rng: np.random.Generator) -> frame.Body:
+    return frame.Body(i, rng.uniform(-3, 3, (J, 3)), rng.integers(0, 5, J).astype(np.int8))
+
+
+def test_round_trip_example() -> None:
+    rng = np.random.default_rng(1)
+    f = frame.Frame(7, 12.5, (_body("1", rng), frame.Body("2")), {"src": "6", "x": "y"})
+    g = frame.parse(frame.serialize(f))
+    assert (g.seq, g.t, g.extra) == (7, 12.5, {"src": "6", "x": "y"})
+    assert g.bodies[1].lost
+    b = g.bodies[0]
+    assert b.xyz is not None and b.state is not None
+    np.testing.assert_allclose(b.xyz, f.bodies[0].xyz, atol=5.1e-5)
+    np.testing.assert_array_equal(b.state, f.bodies[0].state)
+
+
+coords = st.floats(-10, 10, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seq=st.integers(0, 2**40), t=st.floats(0, 1e6), n=st.integers(0, 6),
+       seed=st.integers(0, 2**32 - 1), lost=st.lists(st.booleans(), min_size=6, max_size=6))
+def test_round_trip_property(seq: int, t: float, n: int, seed: int, lost: list[bool]) -> None:
+    rng = np.random.default_rng(seed)
+    bodies = tuple(frame.Body(str(i)) if lost[i] else _body(str(i), rng) for i in range(n))
+    f = frame.Frame(seq, t, bodies)
+    data = frame.serialize(f)
+    g = frame.parse(data)
+    assert g.seq == seq and abs(g.t - t) <= 5e-7
+    assert [b.id for b in g.bodies] == [b.id for b in bodies]
+    for a, b in zip(bodies, g.bodies, strict=True):
+        assert a.lost == b.lost
+        if a.xyz is not None and b.xyz is not None:
+            assert np.abs(a.xyz - b.xyz).max() <= 5.1e-5
+            np.testing.assert_array_equal(a.state, b.state)
+    assert frame.serialize(g) == data  # stable after one trip
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=200, deadline=None)
+def test_garbage_raises_frame_error_only(data: bytes) -> None:
+    try:
+        frame.parse(data)
+    except FrameError as exc:
+        assert exc.reason
+
+
+def test_missing_joints_are_not_tracked_and_numeric_states() -> None:
+    f = frame.parse("SKEL/1 seq=1 t=0.5\nbody 9\nHead 0 1 2 2\nHandLeft 1 1 1 1\n")
+    b = f.bodies[0]
+    assert b.state is not None and b.xyz is not None
+    idx = topology.get().index
+    assert b.state[idx["Head"]] == frame.T and b.state[idx["HandLeft"]] == frame.I
+    assert b.state[idx["SpineBase"]] == frame.N
+    assert b.xyz[idx["Head"]].tolist() == [0, 1, 2]
+
+
+def test_unknown_header_keys_are_kept_and_ignored() -> None:
+    f = frame.parse("SKEL/1 seq=1 t=0 fw=2.1 zone=A\n")
+    assert f.extra == {"fw": "2.1", "zone": "A"} and f.bodies == ()
+
+
+def test_kinect_v1_topology_by_header() -> None:
+    f = frame.parse("SKEL/1 seq=1 t=0 topo=kinect_v1\nbody 1\nHipCenter 0 0 2 T\n")
+    b = f.bodies[0]
+    assert b.xyz is not None and b.xyz.shape == (20, 3)
+    assert frame.serialize(f).startswith(b"SKEL/1 seq=1 t=0.000000 topo=kinect_v1\n")
+
+
+@pytest.mark.parametrize(("text", "reason", "words"), [
+    ("", "header", "line 1"),
+    ("SKEL/2 seq=1 t=0\n", "header", "missing header"),
+    ("SKEL/1 t=0\n", "header", "seq"),
+    ("SKEL/1 seq=x t=0\n", "bad_number", "seq"),
+    ("SKEL/1 seq=1 t=nan\n", "not_finite", "line 1"),
+    ("SKEL/1 seq=1 t=0 t=1\n", "header", "duplicate"),
+    ("SKEL/1 seq=1 t=0 topo=../../etc\n", "header", "topology"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nHead 0 0 inf T\n", "not_finite", "line 3"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nHead 0 0 x T\n", "bad_number", "line 3"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nNose 0 0 1 T\n", "unknown_joint", "Nose"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nHead 0 0 1 T\nHead 0 0 1 T\n", "duplicate", "line 4"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nHead 0 0 1 Q\n", "bad_state", "line 3"),
+    ("SKEL/1 seq=1 t=0\nHead 0 0 1 T\n", "syntax", "line 2"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nHead 0 0 1\n", "syntax", "line 3"),
+    ("SKEL/1 seq=1 t=0\nbody 1 gone\n", "syntax", "line 2"),
+    ("SKEL/1 seq=1 t=0\nbody 1\nbody 1\n", "duplicate", "line 3"),
+    ("SKEL/1 seq=1 t=0\n" + "".join(f"body {i}\n" for i in range(7)), "too_many_bodies",
+     "line 8"),
+])
+def test_errors_name_line_and_problem(text: str, reason: str, words: str) -> None:
+    with pytest.raises(FrameError, match=words) as info:
+        frame.parse(text)
+    assert info.value.reason == reason
+
+
+def test_oversize_and_non_ascii() -> None:
+    with pytest.raises(FrameError) as info:
+        frame.parse(b"SKEL/1 seq=1 t=0\n" + b" " * 70000)
+    assert info.value.reason == "oversize"
+    with pytest.raises(FrameError) as info:
+        frame.parse("SKEL/1 seq=1 t=0 name=é\n".encode())
+    assert info.value.reason == "encoding"

@@ -1,0 +1,177 @@
+"""The correction pipeline: steady output, bodies that leave, bad order, proportions, estimates."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge import clean, config, correct, frame, importers, topology
+from edge.pipeline import SensorPipeline
+
+DATA = Path(__file__).parent / "data"
+TOPO = topology.get()
+
+
+def laban_frames() -> list[tuple[frame.Frame, float]]:
+    recs = list(importers.laban(DATA / "Ges01_wavehand.csv"))
+    return [(frame.parse(r.payload), r.t) for r in recs]
+
+
+def run_grid(pipe: SensorPipeline, items: list[tuple[frame.Frame, float]], rate: float = 60.0
+             ) -> list[tuple[float, frame.Frame]]:
+    out = []
+    start = items[0][1]
+    k = 0
+    for fr, arrival in items:
+        while start + k / rate < arrival:
+            o = pipe.tick(start + k / rate)
+            if o is not None:
+                out.append((start + k / rate, o))
+            k += 1
+        pipe.push(fr, arrival)
+    return out
+
+
+@pytest.mark.parametrize("method", ["edge", "paper"])
+def test_steady_output_and_no_nan(method: str) -> None:
+    cfg = dataclasses.replace(config.Pipeline(), method=method)
+    out = run_grid(SensorPipeline(cfg, TOPO), laban_frames())
+    times = np.array([t for t, _ in out])
+    assert np.diff(times).max() < 0.025
+    assert len(out) > 250
+    for _, o in out:
+        for b in o.bodies:
+            assert b.xyz is not None and np.isfinite(b.xyz).all()
+    seqs = [o.seq for _, o in out]
+    assert seqs == list(range(1, len(out) + 1))
+    assert int(out[-1][1].extra["src"]) > 100
+
+
+def _bone_cv(frames: list[frame.Frame]) -> float:
+    xyz = np.stack([b.xyz for f in frames for b in f.bodies if b.xyz is not None])
+    lengths = correct.lengths(correct.bone_vectors(xyz, TOPO))
+    return float(np.mean(lengths.std(axis=0) / lengths.mean(axis=0)))
+
+
+def test_edge_holds_bone_lengths_far_tighter_than_the_input() -> None:
+    items = laban_frames()
+    out = run_grid(SensorPipeline(config.Pipeline(), TOPO), items)
+    raw_cv = _bone_cv([f for f, _ in items])
+    out_cv = _bone_cv([o for _, o in out[30:]])
+    assert out_cv < 0.015
+    assert out_cv < raw_cv / 3
+
+
+def test_body_times_out_as_lost_once_then_returns() -> None:
+    items = laban_frames()[:20]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    for fr, arrival in items:
+        pipe.push(fr, arrival)
+    last = items[-1][1]
+    assert pipe.tick(last + 0.1) is not None
+    lost = pipe.tick(last + 0.6)
+    assert lost is not None and [b.lost for b in lost.bodies] == [True]
+    assert pipe.tick(last + 0.62) is None
+    fr, _ = items[0]
+    again = frame.Frame(10_000, items[-1][0].t + 1.0, fr.bodies)
+    assert pipe.push(again, last + 1.0) is None
+    back = pipe.tick(last + 1.01)
+    assert back is not None and not back.bodies[0].lost
+
+
+def test_explicit_lost_and_duplicate_and_stale() -> None:
+    items = laban_frames()[:5]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    for fr, arrival in items[:3]:
+        assert pipe.push(fr, arrival) is None
+    assert pipe.push(items[2][0], items[2][1] + 0.001) == "duplicate"
+    assert pipe.push(items[1][0], items[2][1] + 0.002) == "stale"
+    gone = frame.Frame(99, items[3][0].t, (frame.Body("0"),))
+    assert pipe.push(gone, items[3][1]) is None
+    out = pipe.tick(items[3][1])
+    assert out is not None and out.bodies[0].lost and pipe.active == 0
+
+
+def test_clock_jump_restarts_filters_without_a_glitch() -> None:
+    items = laban_frames()[:40]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    for fr, arrival in items[:20]:
+        pipe.push(fr, arrival)
+    for fr, arrival in items[20:]:  # the sensor clock steps back by an hour
+        pipe.push(frame.Frame(fr.seq, fr.t - 3600.0, fr.bodies), arrival)
+    out = pipe.tick(items[-1][1] + 0.01)
+    assert out is not None
+    body = out.bodies[0]
+    raw = items[-1][0].bodies[0]
+    assert body.xyz is not None and raw.xyz is not None
+    assert np.abs(body.xyz - raw.xyz).max() < 0.1
+
+
+def test_more_people_than_slots_evicts_the_longest_silent() -> None:
+    cfg = dataclasses.replace(config.Pipeline(), max_bodies=2)
+    pipe = SensorPipeline(cfg, TOPO)
+    base = laban_frames()[0][0].bodies[0]
+    for i, bid in enumerate(["a", "b", "c"]):
+        pipe.push(frame.Frame(i, i * 0.03, (frame.Body(bid, base.xyz, base.state),)), i * 0.03)
+    out = pipe.tick(0.07)
+    assert out is not None
+    assert sorted((b.id, b.lost) for b in out.bodies) == [("a", True), ("b", False),
+                                                           ("c", False)]
+
+
+def _occluded(items: list[tuple[frame.Frame, float]], joints: list[str], start: int
+              ) -> list[tuple[frame.Frame, float]]:
+    """Hide ``joints`` from frame ``start`` on, with garbage positions (as a Kinect does)."""
+    idx = [TOPO.index[j] for j in joints]
+    out = []
+    for k, (fr, arrival) in enumerate(items):
+        b = fr.bodies[0]
+        assert b.xyz is not None and b.state is not None
+        xyz, st = b.xyz.copy(), b.state.copy()
+        if k >= start:
+            xyz[idx] = xyz[TOPO.index["SpineMid"]]  # bunched up on the torso
+            st[idx] = frame.N
+        out.append((frame.Frame(fr.seq, fr.t, (frame.Body("0", xyz, st),)), arrival))
+    return out
+
+
+@pytest.mark.parametrize("method", ["edge", "paper"])
+def test_hidden_joints_are_estimated_near_the_truth(method: str) -> None:
+    items = laban_frames()[:60]
+    hidden = ["WristLeft", "HandLeft", "HandTipLeft", "ThumbLeft"]
+    occ = _occluded(items, hidden, 40)
+    cfg = dataclasses.replace(config.Pipeline(), method=method)
+    pipe = SensorPipeline(cfg, TOPO)
+    for fr, arrival in occ:
+        pipe.push(fr, arrival)
+    out = pipe.tick(occ[-1][1])
+    assert out is not None
+    b, truth = out.bodies[0], items[-1][0].bodies[0]
+    assert b.xyz is not None and b.state is not None and truth.xyz is not None
+    idx = [TOPO.index[j] for j in hidden]
+    assert set(b.state[idx].tolist()) == {frame.E}
+    garbage = np.linalg.norm(occ[-1][0].bodies[0].xyz[idx] - truth.xyz[idx], axis=1).mean()
+    err = np.linalg.norm(b.xyz[idx] - truth.xyz[idx], axis=1).mean()
+    assert err < garbage / 2
+
+
+def test_live_tuning_keeps_state_and_applies() -> None:
+    items = laban_frames()[:30]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    for fr, arrival in items:
+        pipe.push(fr, arrival)
+    before = pipe.tick(items[-1][1])
+    pipe.configure(dataclasses.replace(config.Pipeline(), process_noise=0.5))
+    after = pipe.tick(items[-1][1] + 0.001)
+    assert before is not None and after is not None
+    assert pipe.active == 1 and after.seq == before.seq + 1
+
+
+def test_clean_is_deterministic_and_sorted() -> None:
+    recs = list(importers.laban(DATA / "Ges01_wavehand.csv"))
+    a = [r.to_json() for r in clean.run(recs, config.Config())]
+    b = [r.to_json() for r in clean.run(list(reversed(recs)), config.Config())]
+    assert a == b and len(a) > 250
