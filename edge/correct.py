@@ -8,6 +8,8 @@ its whole subtree (paper §3.2). No I/O, no clocks, no logging.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -21,7 +23,7 @@ _LIMB_GROUPS = ("arm", "hand", "leg", "foot")
 
 def bone_vectors(xyz: Array, topo: Topology) -> Array:
     """(K,J,3) positions → (K,B,3) bone vectors, child minus parent."""
-    return xyz[:, topo.bone_child] - xyz[:, topo.bone_parent]
+    return xyz[:, topo.child_sel] - np.take(xyz, topo.bone_parent, axis=1)
 
 
 def assemble(root: Array, bones: Array, topo: Topology) -> Array:
@@ -65,22 +67,52 @@ def body_frame(xyz: Array, topo: Topology) -> tuple[Array, Mask]:
     Columns: x from the left hip to the right hip, y from the pelvis up the spine, z = x × y.
     A frame whose axes are degenerate (joints on top of each other) is flagged invalid.
     """
+    if len(xyz) == 1:
+        return _body_frame_one(xyz[0], topo)
     o, u, left, right = topo.frame_joints
     y = xyz[:, u] - xyz[:, o]
     x = xyz[:, right] - xyz[:, left]
-    ny = np.linalg.norm(y, axis=-1)
-    y = y / np.maximum(ny, 1e-9)[:, None]
-    x = x - np.einsum("kd,kd->k", x, y)[:, None] * y  # Gram–Schmidt: x ⟂ y
-    nx = np.linalg.norm(x, axis=-1)
-    x = x / np.maximum(nx, 1e-9)[:, None]
-    z = np.cross(x, y)
+    ny = np.sqrt(np.einsum("kd,kd->k", y, y))
+    y /= np.maximum(ny, 1e-9)[:, None]
+    x -= np.einsum("kd,kd->k", x, y)[:, None] * y  # Gram–Schmidt: x ⟂ y
+    nx = np.sqrt(np.einsum("kd,kd->k", x, x))
+    x /= np.maximum(nx, 1e-9)[:, None]
+    rot = np.empty((len(xyz), 3, 3))
+    rot[:, :, 0] = x
+    rot[:, :, 1] = y
+    # z = x × y, written out (np.cross costs more than the rest of this function)
+    rot[:, 0, 2] = x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1]
+    rot[:, 1, 2] = x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]
+    rot[:, 2, 2] = x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
     ok = (ny > 0.05) & (nx > 0.02)
-    return np.stack([x, y, z], axis=-1), ok
+    return rot, ok
+
+
+def _body_frame_one(xyz: Array, topo: Topology) -> tuple[Array, Mask]:
+    """``body_frame`` for one body in plain floats: the same maths, a tenth of the overhead."""
+    o, u, left, right = (xyz[j].tolist() for j in topo.frame_joints)
+    y0, y1, y2 = u[0] - o[0], u[1] - o[1], u[2] - o[2]
+    ny = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    s = 1.0 / max(ny, 1e-9)
+    y0, y1, y2 = y0 * s, y1 * s, y2 * s
+    x0, x1, x2 = right[0] - left[0], right[1] - left[1], right[2] - left[2]
+    d = x0 * y0 + x1 * y1 + x2 * y2
+    x0, x1, x2 = x0 - d * y0, x1 - d * y1, x2 - d * y2  # Gram–Schmidt: x ⟂ y
+    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    s = 1.0 / max(nx, 1e-9)
+    x0, x1, x2 = x0 * s, x1 * s, x2 * s
+    rot = np.array([[[x0, y0, x1 * y2 - x2 * y1],
+                     [x1, y1, x2 * y0 - x0 * y2],
+                     [x2, y2, x0 * y1 - x1 * y0]]])  # columns x, y, z = x × y
+    return rot, np.array([ny > 0.05 and nx > 0.02])
 
 
 def frame_ok(state: npt.NDArray[np.int8], topo: Topology, tracked: int) -> Mask:
     """(K,) True where all four body-frame joints have state ≥ ``tracked``."""
-    return np.all(state[:, list(topo.frame_joints)] >= tracked, axis=-1)
+    if len(state) == 1:
+        row = state[0]
+        return np.array([min(int(row[j]) for j in topo.frame_joints) >= tracked])
+    return np.all(np.take(state, topo.frame_joints, axis=1) >= tracked, axis=-1)
 
 
 def limb_bones(topo: Topology) -> Mask:

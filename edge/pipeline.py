@@ -21,6 +21,16 @@ Array = npt.NDArray[np.float64]
 
 CLOCK_JUMP = 2.0  # s: a sensor clock stepping further than this resets the filters
 
+Selector = slice | npt.NDArray[np.intp]
+
+
+def _selector(rows: npt.NDArray[np.intp]) -> Selector:
+    """Slot rows as a slice when they are contiguous (views instead of copies), else as is."""
+    first = int(rows[0])
+    if len(rows) == 1 or (np.diff(rows) == 1).all():
+        return slice(first, first + len(rows))
+    return rows
+
 
 class SensorPipeline:
     """The live state of one sensor: its body slots, bone statistics and Kalman bank."""
@@ -66,11 +76,14 @@ class SensorPipeline:
         factor = {g: getattr(cfg, f"{g}_noise") for g in ("torso", "head", "arm", "hand", "leg",
                                                           "foot")}
         self.q = cfg.process_noise * np.array([factor[g] for g in self.topo.group])
-        self.noise = np.zeros(5)  # measurement σ by corrected state code, m
-        self.noise[[T, F]] = cfg.noise_tracked
-        self.noise[I] = cfg.noise_inferred
-        self.noise[[E, N]] = cfg.noise_estimated
+        noise = np.zeros(5)  # measurement σ by corrected state code, m
+        noise[[T, F]] = cfg.noise_tracked
+        noise[I] = cfg.noise_inferred
+        noise[[E, N]] = cfg.noise_estimated
+        self.noise2 = noise * noise
         self.edge = cfg.method == "edge"
+        self.gate2 = 3.0 * cfg.gate**2  # d² is χ² with 3 dof: gate σ per axis
+        self.alpha = 1.0 - 0.5 ** ((1.0 / 30.0) / cfg.bone_halflife)
 
     @property
     def active(self) -> int:
@@ -104,8 +117,10 @@ class SensorPipeline:
             xyz.append(body.xyz)
             st.append(body.state)
         if rows:
-            self._measure(np.array(rows, dtype=np.intp), np.stack(xyz), np.stack(st),
-                          frame.t, arrival)
+            one = len(rows) == 1
+            self._measure(np.array(rows, dtype=np.intp),
+                          xyz[0][None] if one else np.stack(xyz),
+                          st[0][None] if one else np.stack(st), frame.t, arrival)
         return None
 
     def _slot(self, body_id: str, arrival: float, taken: list[int]) -> int:
@@ -134,25 +149,27 @@ class SensorPipeline:
 
     def _measure(self, rows: npt.NDArray[np.intp], xyz: Array, st: npt.NDArray[np.int8],
                  t: float, arrival: float) -> None:
-        topo, cfg = self.topo, self.cfg
+        topo = self.topo
+        sel = _selector(rows)
         tracked = st == T
         bones = correct.bone_vectors(xyz, topo)
         length = correct.lengths(bones)
-        both = tracked[:, topo.bone_child] & tracked[:, topo.bone_parent]
+        both = tracked[:, topo.child_sel] & np.take(tracked, topo.bone_parent, axis=1)
         out = st.copy()
         if self.edge:
-            bones, fitted, hidden = self._correct_edge(rows, xyz, st, bones, length, both, t)
+            bones, fitted, hidden = self._correct_edge(sel, xyz, st, bones, length, both)
         else:
             bones, fitted, hidden = self._correct_paper(rows, bones, length, both, tracked)
-        child = topo.bone_child
+        child = topo.child_sel
         sub = out[:, child]
-        sub = np.where(fitted & (sub != N), F, sub)
-        sub = np.where(hidden, E, sub)
-        out[:, child] = sub
+        sub[fitted & (sub != N)] = F
+        sub[hidden] = E
+        if not isinstance(child, slice):  # a slice is a view: already written
+            out[:, child] = sub
         root = xyz[:, topo.root]
         z = correct.assemble(root, bones, topo)
-        self._filter(rows, z, out, t)
-        self.arrived[rows] = arrival
+        self._filter(rows, sel, z, out, t)
+        self.arrived[sel] = arrival
 
     def _correct_paper(self, rows: npt.NDArray[np.intp], bones: Array, length: Array,
                        both: npt.NDArray[np.bool_], tracked: npt.NDArray[np.bool_]
@@ -178,65 +195,79 @@ class SensorPipeline:
         bones = correct.estimate_paper(bones, hidden, mean, self.last_dir[rows], topo)
         return bones, fit, hidden
 
-    def _correct_edge(self, rows: npt.NDArray[np.intp], xyz: Array, st: npt.NDArray[np.int8],
-                      bones: Array, length: Array, both: npt.NDArray[np.bool_], t: float
+    def _correct_edge(self, rows: Selector, xyz: Array, st: npt.NDArray[np.int8],
+                      bones: Array, length: Array, both: npt.NDArray[np.bool_]
                       ) -> tuple[Array, npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
         """edge: learned per-person bone lengths held to ±bone_tolerance, body-frame estimates."""
         topo, cfg = self.topo, self.cfg
-        L, n = self.length[rows], self.seen[rows]
+        L, n = self.length[rows], self.seen[rows]  # views when rows is a slice
         # learn: running mean for the first samples, then an exponential average whose
         # half-life is bone_halflife at 30 Hz; far-off samples (>20 %) are not learned from
-        alpha = np.maximum(1.0 / (n + 1.0), 1.0 - 0.5 ** ((1.0 / 30.0) / cfg.bone_halflife))
-        learn = both & ((n < 1) | (np.abs(length - L) < 0.2 * L))
-        L = np.where(learn, L + alpha * (length - L), L)
+        dev = length - L
+        learn = both & ((n < 1) | (np.abs(dev) < 0.2 * L))
+        alpha = np.maximum(1.0 / (n + 1.0), self.alpha) * learn
+        L = L + alpha * dev  # L ← L + α (l − L)
         n = n + learn
         self.length[rows], self.seen[rows] = L, n
         has = n > 0
-        lo, hi = L * (1.0 - cfg.bone_tolerance), L * (1.0 + cfg.bone_tolerance)
-        target = np.clip(length, lo, hi)
-        fit = has & (st[:, topo.bone_child] != N) & (np.abs(target - length) > 1e-9)
-        bones = np.where(fit[..., None], correct.scale_to(bones, length, target), bones)
+        tol = cfg.bone_tolerance
+        target = np.minimum(np.maximum(length, L * (1.0 - tol)), L * (1.0 + tol))
+        measured = st[:, topo.child_sel] != N
+        fit = has & measured & (target != length)
+        direction = bones / np.maximum(length, 1e-9)[..., None]
+        bones = np.where(fit[..., None], direction * target[..., None], bones)
         rot, ok = correct.body_frame(xyz, topo)
         ok &= correct.frame_ok(st, topo, T)
-        rot = np.where(ok[:, None, None], rot, self.rot[rows])
+        if not ok.all():
+            rot = np.where(ok[:, None, None], rot, self.rot[rows])
         self.rot[rows] = rot
-        u = np.matmul(correct.unit(bones), rot)  # body-axis direction: u = Rᵀ d (row form)
-        self.body_dir[rows] = np.where(both[..., None], u, self.body_dir[rows])
+        body_dir = np.where(both[..., None], np.matmul(direction, rot), self.body_dir[rows])
+        self.body_dir[rows] = body_dir  # u = Rᵀ d (row form), kept where observed
         known = self.known[rows] | both
         self.known[rows] = known
-        hidden = (st[:, topo.bone_child] == N) & known & has
-        bones = correct.estimate_edge(bones, hidden, L, self.body_dir[rows], rot, known)
+        hidden = ~measured & known & has
+        if hidden.any():
+            bones = correct.estimate_edge(bones, hidden, L, body_dir, rot, known)
         return bones, fit & ~hidden, hidden
 
-    def _filter(self, rows: npt.NDArray[np.intp], z: Array, out: npt.NDArray[np.int8],
-                t: float) -> None:
+    def _filter(self, rows: npt.NDArray[np.intp], sel: Selector, z: Array,
+                out: npt.NDArray[np.int8], t: float) -> None:
         cfg, bank = self.cfg, self.bank
-        depth = np.clip((z[..., 2] / 2.5) ** 2, 0.5, 4.0)  # Kinect noise grows with depth²
-        r2 = (self.noise[out] ** 2) * depth
-        new = self.fresh[rows]
-        if new.any():
+        zr = z[:, self.topo.root, 2:3]  # the body's depth, (K,1) m
+        # Kinect depth noise grows with distance²: σ² scales as (z/2.5 m)², within [0.5, 4]
+        r2 = self.noise2[out] * np.minimum(np.maximum(zr * zr * (1.0 / 6.25), 0.5), 4.0)
+        new = self.fresh[sel]
+        if new.any():  # rare: a body just appeared, or the clock jumped
             bank.start(rows[new], z[new], r2[new])
             self.fresh[rows[new]] = False
             self.rejects[rows[new]] = 0
-        old = ~new
-        if old.any():
-            r, zz, rr = rows[old], z[old], r2[old]
-            dt = np.maximum(t - self.tf[r], 1e-4)
-            q = np.broadcast_to(self.q, (len(r), self.topo.n_joints))
-            if self.edge and cfg.adapt_speed > 0:
-                speed2 = np.einsum("kjd,kjd->kj", bank.v[r], bank.v[r])
-                q = q * (1.0 + speed2 / cfg.adapt_speed**2)
-            bank.predict(r, dt, q)
-            y, S, d2 = bank.innovation(r, zz, rr)
-            use = np.ones(d2.shape, dtype=bool)
-            if self.edge and cfg.gate > 0:
-                reject = (d2 > 3.0 * cfg.gate**2) & (self.rejects[r] < cfg.gate_reset)
-                self.rejects[r] = np.where(reject, self.rejects[r] + 1, 0)
-                use = ~reject
-                sub = out[old]
-                sub[reject] = E
-                out[old] = sub
-            bank.update(r, y, S, use)
+            if new.all():
+                self.tf[sel] = t
+                self.state[sel] = out
+                return
+            old = ~new
+            sel, z, r2, part = rows[old], z[old], r2[old], out[old]
+        else:
+            part = out
+        dt = np.maximum(t - self.tf[sel], 1e-4)
+        q = self.q
+        if self.edge and cfg.adapt_speed > 0:
+            v = bank.v[sel]
+            q = q * (1.0 + (v * v).sum(axis=-1) * (1.0 / cfg.adapt_speed**2))
+        bank.predict(sel, dt, q)
+        y, S, d2 = bank.innovation(sel, z, r2)
+        if self.edge and cfg.gate > 0:
+            rej = self.rejects[sel]
+            reject = (d2 > self.gate2) & (rej < cfg.gate_reset)
+            rej += 1
+            rej *= reject  # consecutive rejections: +1 when rejected, else back to 0
+            self.rejects[sel] = rej
+            np.copyto(part, E, where=reject)
+            bank.update(sel, y, S, ~reject)
+        else:
+            bank.update(sel, y, S, None)
+        if part is not out:
+            out[~new] = part
         self.tf[rows] = t
         self.state[rows] = out
 

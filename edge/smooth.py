@@ -19,6 +19,7 @@ import numpy.typing as npt
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
+Rows = slice | npt.NDArray[np.intp]
 
 
 def predict(x: Array, v: Array, P: Array, dt: Array | float, q: Array
@@ -73,29 +74,63 @@ def initial(z: Array, r2: Array, vel_var: float = 1.0) -> tuple[Array, Array, Ar
 
 
 class KalmanBank:
-    """Filters for S slots × J joints; rows are addressed by slot index arrays."""
+    """Filters for S slots × J joints; rows are addressed by a slice (fast: views) or an index
+    array. The arithmetic is ``predict``/``innovation``/``update`` above, done in place; the
+    covariance is kept as three contiguous (S,J) arrays ``pp, pv, vv`` (``P`` stacks them)."""
 
     def __init__(self, slots: int, joints: int) -> None:
         self.x = np.zeros((slots, joints, 3))
         self.v = np.zeros((slots, joints, 3))
-        self.P = np.zeros((slots, joints, 3))
+        self.pp = np.zeros((slots, joints))
+        self.pv = np.zeros((slots, joints))
+        self.vv = np.zeros((slots, joints))
 
-    def start(self, rows: npt.NDArray[np.intp], z: Array, r2: Array) -> None:
+    @property
+    def P(self) -> Array:
+        """(S,J,3) covariance entries (P_pp, P_pv, P_vv), as the procedural form keeps them."""
+        return np.stack([self.pp, self.pv, self.vv], axis=-1)
+
+    def start(self, rows: Rows, z: Array, r2: Array, vel_var: float = 1.0) -> None:
         """Start the filters of ``rows`` at measurements ``z`` (K,J,3)."""
-        self.x[rows], self.v[rows], self.P[rows] = initial(z, r2)
+        self.x[rows] = z
+        self.v[rows] = 0.0
+        self.pp[rows] = r2
+        self.pv[rows] = 0.0
+        self.vv[rows] = vel_var
 
-    def predict(self, rows: npt.NDArray[np.intp], dt: Array, q: Array) -> None:
-        self.x[rows], self.v[rows], self.P[rows] = predict(
-            self.x[rows], self.v[rows], self.P[rows], dt, q)
+    def predict(self, rows: Rows, dt: Array, q: Array) -> None:
+        """x = x + v dt;  P = F P Fᵀ + Q, for ``dt`` (K,) and ``q`` (K,J) or (J,)."""
+        d = dt[:, None]
+        pp, pv, vv = self.pp[rows], self.pv[rows], self.vv[rows]
+        qd = q * d
+        pp += d * (2.0 * pv + d * (vv + qd * (1.0 / 3.0)))  # + 2dt·P_pv + dt²·P_vv + q dt³/3
+        pv += d * (vv + 0.5 * qd)  # + dt·P_vv + q dt²/2
+        vv += qd  # + q dt
+        self.x[rows] += self.v[rows] * d[..., None]
+        if not isinstance(rows, slice):  # an index array gathered copies: write them back
+            self.pp[rows], self.pv[rows], self.vv[rows] = pp, pv, vv
 
-    def innovation(self, rows: npt.NDArray[np.intp], z: Array, r2: Array
-                   ) -> tuple[Array, Array, Array]:
-        return innovation(self.x[rows], self.P[rows], z, r2)
+    def innovation(self, rows: Rows, z: Array, r2: Array) -> tuple[Array, Array, Array]:
+        """``y = z − x``, ``S = P_pp + r²`` and ``d² = |y|²/S`` for ``rows``."""
+        y = z - self.x[rows]
+        S = self.pp[rows] + r2
+        return y, S, np.einsum("kjd,kjd->kj", y, y) / S
 
-    def update(self, rows: npt.NDArray[np.intp], y: Array, S: Array, use: Mask) -> None:
-        self.x[rows], self.v[rows], self.P[rows] = update(
-            self.x[rows], self.v[rows], self.P[rows], y, S, use)
+    def update(self, rows: Rows, y: Array, S: Array, use: Mask | None) -> None:
+        """x = x + K y;  P = (I − K H) P, where ``use`` (all when None)."""
+        pp, pv, vv = self.pp[rows], self.pv[rows], self.vv[rows]
+        inv = 1.0 / S if use is None else use / S
+        k0 = pp * inv
+        k1 = pv * inv
+        self.x[rows] += k0[..., None] * y
+        self.v[rows] += k1[..., None] * y
+        vv -= k1 * pv
+        keep = 1.0 - k0
+        pv *= keep
+        pp *= keep
+        if not isinstance(rows, slice):
+            self.pp[rows], self.pv[rows], self.vv[rows] = pp, pv, vv
 
-    def extrapolate(self, rows: npt.NDArray[np.intp], h: Array) -> Array:
+    def extrapolate(self, rows: Rows, h: Array) -> Array:
         """Positions ``h`` (K,) seconds ahead, without changing the filters: x + v h."""
         return self.x[rows] + self.v[rows] * h[:, None, None]

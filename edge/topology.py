@@ -47,6 +47,13 @@ class Topology:
     root: int = 0
 
     @property
+    def child_sel(self) -> slice | npt.NDArray[np.intp]:
+        """``bone_child`` as a slice when the root is joint 0 (a view instead of a gather)."""
+        if self.root == 0:
+            return slice(1, None)
+        return self.bone_child
+
+    @property
     def n_joints(self) -> int:
         return len(self.joints)
 

@@ -71,10 +71,10 @@ def test_class_matches_procedural_form() -> None:
     x, v, P = smooth.update(x, v, P, y, S, use)
     y2, S2, d22 = bank.innovation(rows, z2, r2)
     bank.update(rows, y2, S2, use)
-    np.testing.assert_array_equal(d2, d22)
-    np.testing.assert_array_equal(bank.x[rows], x)
-    np.testing.assert_array_equal(bank.v[rows], v)
-    np.testing.assert_array_equal(bank.P[rows], P)
+    np.testing.assert_allclose(d2, d22, rtol=1e-12)
+    np.testing.assert_allclose(bank.x[rows], x, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(bank.v[rows], v, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(bank.P[rows], P, rtol=1e-12, atol=1e-15)
     assert not bank.x[[1, 4]].any()  # untouched slots stay untouched
     # a masked-out joint keeps its prediction exactly
     np.testing.assert_array_equal(x[~use], (z + 0.0)[~use])
