@@ -41,6 +41,8 @@ class Broker:
     keepalive_max: int = _f(60, "longest keep-alive a client may ask for, s", 5, 3600)
     stall_seconds: float = _f(5.0, "drop a client whose send buffer stays full this long, s",
                               0.5, 600.0)
+    connect_timeout: float = _f(10.0, "close a connection that sends no CONNECT this long, s "
+                                "(amqtt; Mosquitto waits ~90 s)", 0.5, 600.0)
     mosquitto_bin: str = _f("mosquitto", "the mosquitto executable (backend mosquitto)")
 
 
@@ -96,6 +98,8 @@ class Pipeline:
     gate_reset: int = _f(4, "edge: accept again after this many rejections in a row", 1, 1000)
     max_predict: float = _f(0.1, "longest prediction past the newest frame, s", 0.0, 2.0)
     lead: float = _f(0.0, "extra prediction ahead of the estimated capture time, s", -1.0, 1.0)
+    blend: float = _f(0.03, "edge: a correction is blended into the shown pose over this time "
+                      "constant instead of jumping, s; 0 off", 0.0, 1.0)
     torso_noise: float = _f(0.4, "process-noise factor for torso joints", 0.0, 100.0)
     head_noise: float = _f(0.6, "process-noise factor for the neck and head", 0.0, 100.0)
     arm_noise: float = _f(1.0, "process-noise factor for elbows and wrists", 0.0, 100.0)
@@ -123,6 +127,13 @@ class Config:
     pipeline: Pipeline = field(default_factory=Pipeline)
     http: Http = field(default_factory=Http)
 
+
+# ``edge tune --preset``: pipeline settings measured by ``edge eval`` (docs/quality.md).
+PRESETS: dict[str, dict[str, str]] = {
+    "responsive": {"pipeline.process_noise": "30", "pipeline.max_predict": "0.1"},
+    "default": {},
+    "smooth": {"pipeline.process_noise": "1.5", "pipeline.noise_tracked": "0.012"},
+}
 
 SECTIONS = {f.name: typing.get_type_hints(Config)[f.name] for f in dataclasses.fields(Config)}
 

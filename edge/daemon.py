@@ -178,10 +178,12 @@ class Daemon:
                 if bad:
                     raise ConfigError(f"{bad[0]}: only pipeline keys can be tuned live")
                 new = config.with_overrides(self.cfg, pairs)
-                if req.get("persist", True) and self.config_path is not None:
+                persist = bool(req.get("persist", True)) and self.config_path is not None
+                if persist and self.config_path is not None:
                     config.save_overrides(self.config_path, pairs)
                 self.apply(new)
                 answer["data"] = config.to_dict(self.cfg)["pipeline"]
+                answer["persisted"] = persist
             else:
                 raise ConfigError(f"unknown cmd {cmd!r}; expected 'show' or 'tune'")
         except (ConfigError, OSError) as exc:
@@ -197,8 +199,9 @@ class Daemon:
         if rate_changed:
             self._grid = None
         self._publish_info()
-        log.info("pipeline settings changed: %s",
-                 config.dumps(cfg, only_changed=True).count("\n") // 2)
+        log.info("pipeline settings now: %s", ", ".join(
+            f"{k}={v}" for k, v in config.to_dict(cfg)["pipeline"].items()
+            if v != getattr(config.Pipeline(), k)) or "defaults")
 
     # -- publishing ----------------------------------------------------------------------
     def info(self) -> dict[str, Any]:
@@ -245,6 +248,7 @@ class Daemon:
             "online": True,
             "version": __version__,
             "uptime": round(now - self.started, 1),
+            "time": round(time.time(), 3),
             "connected": self.connected,
             "sensors": sensors,
             "bodies": sum(s["bodies"] for s in sensors.values()),

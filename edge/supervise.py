@@ -44,15 +44,26 @@ def edge_argv(config_path: str | None, *args: str) -> list[str]:
     return head + list(args)
 
 
+# MQTT 3.1.1 CONNECT (clean session, keep-alive 10 s, client id "edge-probe") and DISCONNECT
+_CONNECT = bytes([0x10, 22, 0, 4]) + b"MQTT" + bytes([4, 2, 0, 10, 0, 10]) + b"edge-probe"
+_DISCONNECT = bytes([0xE0, 0])
+
+
 def wait_port(host: str, port: int, timeout: float) -> bool:
-    """True once ``host:port`` accepts a TCP connection, False after ``timeout`` s."""
+    """True once an MQTT broker at ``host:port`` answers CONNECT, False after ``timeout`` s.
+
+    A real MQTT handshake, not a bare TCP connect, so the broker logs no half-open client."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            with socket.create_connection((host, port), timeout=0.5):
-                return True
+            with socket.create_connection((host, port), timeout=0.5) as s:
+                s.sendall(_CONNECT)
+                if s.recv(4)[:1] == b"\x20":  # CONNACK
+                    s.sendall(_DISCONNECT)
+                    return True
         except OSError:
-            time.sleep(0.1)
+            pass
+        time.sleep(0.1)
     return False
 
 
