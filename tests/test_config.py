@@ -76,3 +76,9 @@ def test_save_overrides_is_atomic_and_keeps_only_changes(tmp_path: Path) -> None
     with pytest.raises(ConfigError):
         config.save_overrides(p, {"pipeline.rate": "-3"})
     assert config.load(p) == cfg  # a refused change leaves the file as it was
+
+
+def test_docs_show_the_current_example() -> None:
+    """docs/configuration.md embeds `edge config example`; regenerate it when a key changes."""
+    docs = (Path(__file__).parents[1] / "docs/configuration.md").read_text()
+    assert config.example() in docs, "docs/configuration.md is stale: paste `edge config example`"
