@@ -19,6 +19,7 @@ from edge.topology import Topology
 
 Array = npt.NDArray[np.float64]
 
+HIDE = 0
 CLOCK_JUMP = 2.0  # s: a sensor clock stepping further than this resets the filters
 
 Selector = slice | npt.NDArray[np.intp]
@@ -65,6 +66,9 @@ class SensorPipeline:
         self.body_dir = np.zeros((S, B, 3))
         self.known = np.zeros((S, B), dtype=bool)
         self.rot = np.broadcast_to(np.eye(3), (S, 3, 3)).copy()
+        # edge: the shown pose blends each correction in (offset (S,J,3) and when it was made)
+        self.blend_x = np.zeros((S, J, 3))
+        self.blend_t = np.zeros(S)
 
     def configure(self, cfg: config.Pipeline) -> None:
         """Apply new parameters live; state survives unless the slot or window size changed."""
@@ -84,6 +88,7 @@ class SensorPipeline:
         self.edge = cfg.method == "edge"
         self.gate2 = 3.0 * cfg.gate**2  # d² is χ² with 3 dof: gate σ per axis
         self.alpha = 1.0 - 0.5 ** ((1.0 / 30.0) / cfg.bone_halflife)
+        self.tables = correct.tables(self.topo)
 
     @property
     def active(self) -> int:
@@ -94,8 +99,10 @@ class SensorPipeline:
         """Take one raw frame; returns a drop reason (``duplicate``, ``stale``) or None."""
         if self.last_t is not None:
             step = frame.t - self.last_t
-            if abs(step) > CLOCK_JUMP:
-                self.fresh[:] = True  # the sensor clock jumped: start every filter again
+            if abs(step) > CLOCK_JUMP or (step <= 0.0 and not self.active):
+                # the sensor clock jumped, or the sensor came back with a new clock after all
+                # its bodies had left: start every filter again
+                self.fresh[:] = True
                 self.offset = None
             elif frame.seq == self.last_src and step == 0.0:
                 return "duplicate"
@@ -138,6 +145,7 @@ class SensorPipeline:
         self.known[row] = False
         self.rejects[row] = 0
         self.rot[row] = np.eye(3)
+        self.blend_x[row] = 0.0
         self.arrived[row] = arrival
         return row
 
@@ -155,83 +163,77 @@ class SensorPipeline:
         bones = correct.bone_vectors(xyz, topo)
         length = correct.lengths(bones)
         both = tracked[:, topo.child_sel] & np.take(tracked, topo.bone_parent, axis=1)
-        out = st.copy()
         if self.edge:
-            bones, fitted, hidden = self._correct_edge(sel, xyz, st, bones, length, both)
+            z, out = self._correct_edge(sel, xyz, st, tracked, bones, length, both)
         else:
-            bones, fitted, hidden = self._correct_paper(rows, bones, length, both, tracked)
-        child = topo.child_sel
-        sub = out[:, child]
-        sub[fitted & (sub != N)] = F
-        sub[hidden] = E
-        if not isinstance(child, slice):  # a slice is a view: already written
-            out[:, child] = sub
-        root = xyz[:, topo.root]
-        z = correct.assemble(root, bones, topo)
-        self._filter(rows, sel, z, out, t)
+            z, out = self._correct_paper(rows, xyz, st, length, both, tracked)
+        self._filter(rows, sel, z, out, t, arrival)
         self.arrived[sel] = arrival
 
-    def _correct_paper(self, rows: npt.NDArray[np.intp], bones: Array, length: Array,
-                       both: npt.NDArray[np.bool_], tracked: npt.NDArray[np.bool_]
-                       ) -> tuple[Array, npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-        """Paper §3.2–3.3: moving-average fit of tracked bones, estimate of the others."""
+    def _correct_paper(self, rows: npt.NDArray[np.intp], xyz: Array, st: npt.NDArray[np.int8],
+                       length: Array, both: npt.NDArray[np.bool_],
+                       tracked: npt.NDArray[np.bool_]) -> tuple[Array, npt.NDArray[np.int8]]:
+        """Paper §3.2–3.3: moving-average fit of tracked joints, estimate of the others."""
         topo, W = self.topo, self.cfg.window
         count = self.count[rows]
         n = np.minimum(count, W)
         mean = self.ring[rows].sum(axis=-1) / np.maximum(n, 1)
-        accept, fit = correct.average_fit(length, mean, n, W, self.cfg.tolerance)
+        accept, _ = correct.average_fit(length, mean, n, W, self.cfg.tolerance)
         accept &= both
-        fit &= both
         k, b = np.nonzero(accept)
         self.ring[rows[k], b, count[k, b] % W] = length[k, b]  # drop the oldest, append
         self.count[rows[k], b] += 1
-        bones = np.where(fit[..., None], correct.scale_to(bones, length, mean), bones)
-        d = correct.unit(bones)
+        d = correct.unit(correct.bone_vectors(xyz, topo))
         self.last_dir[rows] = np.where(both[..., None], d, self.last_dir[rows])
         self.known[rows] |= both
-        has = (self.count[rows] > 0) & self.known[rows]
-        hidden = ~tracked[:, topo.bone_child] & has
-        mean = self.ring[rows].sum(axis=-1) / np.maximum(np.minimum(self.count[rows], W), 1)
-        bones = correct.estimate_paper(bones, hidden, mean, self.last_dir[rows], topo)
-        return bones, fit, hidden
+        count = self.count[rows]
+        has = (count > 0) & self.known[rows]
+        mean = self.ring[rows].sum(axis=-1) / np.maximum(np.minimum(count, W), 1)
+        z, fit, hidden = correct.paper_positions(xyz, tracked, mean, has, count >= W,
+                                                 self.last_dir[rows], self.cfg.tolerance, topo)
+        out = st.copy()
+        sub = out[:, topo.bone_child]
+        sub[fit] = F
+        sub[hidden] = E
+        out[:, topo.bone_child] = sub
+        return z, out
 
     def _correct_edge(self, rows: Selector, xyz: Array, st: npt.NDArray[np.int8],
-                      bones: Array, length: Array, both: npt.NDArray[np.bool_]
-                      ) -> tuple[Array, npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-        """edge: learned per-person bone lengths held to ±bone_tolerance, body-frame estimates."""
-        topo, cfg = self.topo, self.cfg
-        L, n = self.length[rows], self.seen[rows]  # views when rows is a slice
-        # learn: running mean for the first samples, then an exponential average whose
-        # half-life is bone_halflife at 30 Hz; far-off samples (>20 %) are not learned from
-        dev = length - L
-        learn = both & ((n < 1) | (np.abs(dev) < 0.2 * L))
-        alpha = np.maximum(1.0 / (n + 1.0), self.alpha) * learn
-        L = L + alpha * dev  # L ← L + α (l − L)
-        n = n + learn
+                      tracked: npt.NDArray[np.bool_], bones: Array, length: Array,
+                      both: npt.NDArray[np.bool_]) -> tuple[Array, npt.NDArray[np.int8]]:
+        """edge: learn each person's bone lengths; rebuild hidden joints from the last observed
+        direction of each hidden bone in the body frame, hung off the nearest seen ancestor."""
+        tb, cfg = self.tables, self.cfg
+        L, n = correct.learn_lengths(self.length[rows], self.seen[rows], length, both,
+                                     self.alpha, cfg.bone_samples)
         self.length[rows], self.seen[rows] = L, n
-        has = n > 0
-        tol = cfg.bone_tolerance
-        target = np.minimum(np.maximum(length, L * (1.0 - tol)), L * (1.0 + tol))
-        measured = st[:, topo.child_sel] != N
-        fit = has & measured & (target != length)
         direction = bones / np.maximum(length, 1e-9)[..., None]
-        bones = np.where(fit[..., None], direction * target[..., None], bones)
-        rot, ok = correct.body_frame(xyz, topo)
-        ok &= correct.frame_ok(st, topo, T)
-        if not ok.all():
-            rot = np.where(ok[:, None, None], rot, self.rot[rows])
+        body_dir = self.body_dir[rows]
+        known = self.known[rows]
+        rot = correct.body_axes(xyz, tracked, body_dir[:, tb.hips], known[:, tb.hips],
+                                self.rot[rows], self.topo)
         self.rot[rows] = rot
-        body_dir = np.where(both[..., None], np.matmul(direction, rot), self.body_dir[rows])
+        body_dir = np.where(both[..., None], np.matmul(direction, rot), body_dir)
         self.body_dir[rows] = body_dir  # u = Rᵀ d (row form), kept where observed
-        known = self.known[rows] | both
+        known = known | both
         self.known[rows] = known
-        hidden = ~measured & known & has
+        out = st.copy()
+        has = n > 0
+        # fitted (F): a tracked bone whose measured length is off by more than the tolerance
+        sub = out[:, tb.child]
+        off = has & tracked[:, tb.child] & (np.abs(length - L) > cfg.bone_tolerance * L)
+        sub[off] = F
+        hidden = np.zeros(st.shape, dtype=bool)
+        hidden[:, tb.child] = (st[:, tb.child] <= HIDE) & known & has
         if hidden.any():
-            bones = correct.estimate_edge(bones, hidden, L, body_dir, rot, known)
-        return bones, fit & ~hidden, hidden
+            est = np.matmul(body_dir, np.swapaxes(rot, -1, -2)) * L[..., None]  # d = R u
+            xyz = correct.rebuild_hidden(xyz, hidden, est, tb)
+            sub[hidden[:, tb.child]] = E
+        out[:, tb.child] = sub
+        return xyz, out
 
     def _filter(self, rows: npt.NDArray[np.intp], sel: Selector, z: Array,
-                out: npt.NDArray[np.int8], t: float) -> None:
+                out: npt.NDArray[np.int8], t: float, arrival: float) -> None:
         cfg, bank = self.cfg, self.bank
         zr = z[:, self.topo.root, 2:3]  # the body's depth, (K,1) m
         # Kinect depth noise grows with distance²: σ² scales as (z/2.5 m)², within [0.5, 4]
@@ -241,6 +243,7 @@ class SensorPipeline:
             bank.start(rows[new], z[new], r2[new])
             self.fresh[rows[new]] = False
             self.rejects[rows[new]] = 0
+            self.blend_x[rows[new]] = 0.0
             if new.all():
                 self.tf[sel] = t
                 self.state[sel] = out
@@ -256,6 +259,7 @@ class SensorPipeline:
             q = q * (1.0 + (v * v).sum(axis=-1) * (1.0 / cfg.adapt_speed**2))
         bank.predict(sel, dt, q)
         y, S, d2 = bank.innovation(sel, z, r2)
+        use = None
         if self.edge and cfg.gate > 0:
             rej = self.rejects[sel]
             reject = (d2 > self.gate2) & (rej < cfg.gate_reset)
@@ -263,9 +267,20 @@ class SensorPipeline:
             rej *= reject  # consecutive rejections: +1 when rejected, else back to 0
             self.rejects[sel] = rej
             np.copyto(part, E, where=reject)
-            bank.update(sel, y, S, ~reject)
+            use = ~reject
+        if self.edge and cfg.blend > 0:
+            x0, v0 = bank.x[sel].copy(), bank.v[sel].copy()
+            bank.update(sel, y, S, use)
+            # the shown pose would jump by Δ = Δx + Δv h at the next tick: blend it in instead
+            h = arrival - (self.offset or 0.0) + cfg.lead - t
+            h = min(max(h, 0.0), cfg.max_predict)
+            age = arrival - self.blend_t[sel]
+            keep = np.exp(-np.maximum(age, 0.0) / cfg.blend)[:, None, None]
+            self.blend_x[sel] = self.blend_x[sel] * keep - (bank.x[sel] - x0) - (
+                bank.v[sel] - v0) * h
+            self.blend_t[sel] = arrival
         else:
-            bank.update(sel, y, S, None)
+            bank.update(sel, y, S, use)
         if part is not out:
             out[~new] = part
         self.tf[rows] = t
@@ -288,7 +303,11 @@ class SensorPipeline:
             h = np.clip(target - self.tf[rows], 0.0, cfg.max_predict)
             pos = self.bank.extrapolate(rows, h)
             if self.edge:
-                pos = self._hold_lengths(rows, pos)
+                if cfg.blend > 0:
+                    keep = np.exp(-np.maximum(now - self.blend_t[rows], 0.0) / cfg.blend)
+                    pos += self.blend_x[rows] * keep[:, None, None]
+                pos, _ = correct.hold_lengths(pos, self.length[rows], self.seen[rows] > 0,
+                                              cfg.bone_tolerance, self.tables)
             t_out = float(np.max(self.tf[rows] + h))
             bodies = [Body(self.ids[r] or "", pos[k], self.state[r].copy())
                       for k, r in enumerate(rows.tolist())]
@@ -299,14 +318,3 @@ class SensorPipeline:
             extra["topo"] = topo.name
         self.out_seq += 1
         return Frame(self.out_seq, t_out, tuple(bodies), extra)
-
-    def _hold_lengths(self, rows: npt.NDArray[np.intp], pos: Array) -> Array:
-        """Hold every learned bone within ±bone_tolerance of its length, root to leaves."""
-        topo, tol = self.topo, self.cfg.bone_tolerance
-        bones = correct.bone_vectors(pos, topo)
-        length = correct.lengths(bones)
-        L = self.length[rows]
-        target = np.where(self.seen[rows] > 0, np.clip(length, L * (1 - tol), L * (1 + tol)),
-                          length)
-        bones = correct.scale_to(bones, length, target)
-        return correct.assemble(pos[:, topo.root], bones, topo)

@@ -118,7 +118,9 @@ def lan_address() -> str:
 
 
 def install_signals(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM only set ``stop``."""
+    """SIGINT and SIGTERM only set ``stop`` (from the main thread; elsewhere nothing to do)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
 

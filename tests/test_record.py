@@ -1,0 +1,100 @@
+"""Record and replay against a live appliance; a recording cleaned offline matches the daemon."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from click.testing import CliRunner
+from conftest import BrokerProcess, PahoClient
+from test_daemon import OUT, RAW, Publisher, start_daemon, wait_for
+
+from edge import frame, recording
+from edge.cli import cli
+
+
+def _poses(records: list[recording.Record]) -> tuple[np.ndarray, np.ndarray]:
+    ts, xyz = [], []
+    for r in records:
+        f = frame.parse(r.payload)
+        live = [b for b in f.bodies if b.xyz is not None]
+        if live:
+            ts.append(f.t)
+            xyz.append(np.stack([b.xyz for b in sorted(live, key=lambda b: b.id)]))
+    return np.array(ts), np.array(xyz)
+
+
+def test_record_clean_matches_live_and_replay_drives_the_daemon(
+        amqtt_broker: BrokerProcess, tmp_path: Path,
+        mqtt_client: Callable[..., PahoClient]) -> None:
+    d = start_daemon(amqtt_broker, tmp_path)
+    try:
+        sub = mqtt_client(amqtt_broker)
+        sub.subscribe(OUT)
+        pub = Publisher(mqtt_client(amqtt_broker), bodies=2, duration=6.0)
+        wait_for(sub, OUT)
+        rec = tmp_path / "session.jsonl"
+        conn = ["--host", amqtt_broker.host, "--port", str(amqtt_broker.port)]
+        r = CliRunner().invoke(cli, ["record", *conn, str(rec), "--topic", RAW, "--topic", OUT,
+                                     "--duration", "3"])
+        pub.close()
+        assert r.exit_code == 0, r.output
+        lines = rec.read_text().splitlines()
+        assert lines and all(json.loads(line)["payload"] for line in lines)
+        records = list(recording.read(rec))
+        raw = [x for x in records if x.topic == RAW]
+        live = [x for x in records if x.topic == OUT]
+        assert len(raw) >= 60 and len(live) >= 120
+        cleaned = tmp_path / "clean.jsonl"
+        r = CliRunner().invoke(cli, ["clean", str(rec), str(cleaned)])
+        assert r.exit_code == 0, r.output
+        t_live, x_live = _poses(live)
+        t_off, x_off = _poses(list(recording.read(cleaned)))
+        # the live daemon started earlier than the recording: compare once both have settled
+        keep = t_live > t_live[0] + 1.0
+        idx = np.clip(np.searchsorted(t_off, t_live[keep]), 1, len(t_off) - 1)
+        nearest = np.where(np.abs(t_off[idx] - t_live[keep]) < np.abs(t_off[idx - 1]
+                                                                       - t_live[keep]),
+                           idx, idx - 1)
+        err = np.linalg.norm(x_off[nearest] - x_live[keep], axis=-1)
+        assert np.median(err) < 0.01, np.median(err)  # the same pipeline, to a centimetre
+
+        # replay the raw part into the appliance: the daemon corrects it again
+        sub2 = mqtt_client(amqtt_broker)
+        sub2.subscribe("skeleton/corrected/#")
+        stop = threading.Event()
+        result: list[object] = []
+        t = threading.Thread(target=lambda: result.append(CliRunner().invoke(
+            cli, ["replay", *conn, str(rec), "--speed", "2"])), daemon=True)
+        t.start()
+        got = wait_for(sub2, OUT, timeout=10)
+        assert frame.parse(got).bodies
+        t.join(15)
+        stop.set()
+        assert result and getattr(result[0], "exit_code", 1) == 0
+    finally:
+        d.stop()
+
+
+def test_record_is_whole_lines_when_interrupted(tmp_path: Path) -> None:
+    """A writer interrupted mid-session leaves only whole, parseable lines."""
+    path = tmp_path / "r.jsonl"
+    rec = recording.Record(1.0, RAW, "SKEL/1 seq=1 t=0\n")
+    try:
+        with recording.appender(path) as w:
+            for _ in range(10):
+                w.write(rec)
+            raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        pass
+    assert [json.loads(x)["t"] for x in path.read_text().splitlines()] == [1.0] * 10
+
+
+def test_shift_moves_seq_and_t() -> None:
+    from edge.record import shift
+
+    assert shift("SKEL/1 seq=5 t=1.5 src=2\nbody 1 lost\n", 10, 2.0) == \
+        "SKEL/1 seq=15 t=3.500000 src=2\nbody 1 lost\n"
