@@ -295,7 +295,15 @@ class Daemon:
             wait = self.backoff.next()
             log.warning("cannot reach broker %s:%d (%s); retrying in %.1f s", m.host, m.port,
                         exc.strerror or exc, wait)
-            self.stop_event.wait(wait)
+            self._pause(wait)
+
+    def _pause(self, seconds: float) -> None:
+        """Wait out a reconnect delay in slices, so the watchdog keeps hearing from this loop
+        while the broker is away (an outage is not a hang)."""
+        end = time.monotonic() + seconds
+        while not self.stop_event.is_set() and (left := end - time.monotonic()) > 0:
+            service.watchdog()
+            self.stop_event.wait(min(left, 0.5))
 
     def run(self) -> int:
         """Serve until stopped. Returns the process exit code."""
@@ -318,7 +326,7 @@ class Daemon:
                 if rc != paho.MQTT_ERR_SUCCESS:
                     socket_open = False
                     self.connected = False
-                    self.stop_event.wait(self.backoff.next())
+                    self._pause(self.backoff.next())
                 continue
             self.tick(now)
             service.watchdog()

@@ -8,6 +8,7 @@ that exits unexpectedly is restarted after a capped, jittered delay; SIGINT/SIGT
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import socket
 import subprocess
@@ -32,7 +33,10 @@ class Child:
     restart_at: float = 0.0
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(self.argv)  # noqa: S603 - our own interpreter and args
+        # the children are not the service systemd watches: keep its notify socket from them
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+        self.proc = subprocess.Popen(self.argv, env=env)  # noqa: S603 - our interpreter
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
 
