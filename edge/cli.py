@@ -97,6 +97,31 @@ def mqtt_overrides(mqtt_host: str | None, mqtt_port: int | None, user: str | Non
             "mqtt.password": password}
 
 
+def client_config(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None,
+                  user: str | None, password: str | None) -> config.Config:
+    """The config of a client command. With no host given anywhere (option, EDGE_HOST, the
+    file) and no broker on this machine, the appliance is looked for by mDNS (1.5 s)."""
+    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    if mqtt_host is not None or cfg.mqtt.host != config.Mqtt().host:
+        return cfg
+    from edge import supervise
+
+    if supervise.wait_port(cfg.mqtt.host, cfg.mqtt.port, 0.3):
+        return cfg
+    try:
+        from edge import discovery
+
+        found = discovery.discover(timeout=1.5)
+    except EdgeError:
+        return cfg
+    for a in found:
+        if a.addresses and "mqtt" in a.ports:
+            click.echo(f"found {a.name} at {a.addresses[0]}:{a.ports['mqtt']} by mDNS", err=True)
+            return config.with_overrides(cfg, {"mqtt.host": a.addresses[0],
+                                               "mqtt.port": a.ports["mqtt"]})
+    return cfg
+
+
 def setup_logging(name: str, verbose: bool = False) -> None:
     """Journal under systemd, stderr otherwise (edge.service decides)."""
     from edge import service
@@ -230,7 +255,7 @@ def watch(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, user
     """Show each corrected stream's rate, bodies and joint states, updating in place."""
     from edge import watch as watching
 
-    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    cfg = client_config(ctx, mqtt_host, mqtt_port, user, password)
     code = watching.watch(cfg, topic or f"{cfg.daemon.corrected_prefix}/+", once=once,
                           duration=duration)
     sys.exit(code)
@@ -251,7 +276,7 @@ def status(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, use
 
     from edge import ask
 
-    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    cfg = client_config(ctx, mqtt_host, mqtt_port, user, password)
     while True:
         try:
             snap = ask.fetch(cfg.mqtt, timeout)
@@ -325,7 +350,7 @@ def tune(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, user:
     """Change pipeline settings live (admin), e.g. edge tune process_noise=3."""
     from edge import ask
 
-    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    cfg = client_config(ctx, mqtt_host, mqtt_port, user, password)
     changes: dict[str, Any] = {}
     if preset is not None:
         keys = {k for p in config.PRESETS.values() for k in p}
@@ -371,7 +396,7 @@ def record(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, use
     from edge import record as rec
     from edge import supervise
 
-    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    cfg = client_config(ctx, mqtt_host, mqtt_port, user, password)
     stop = threading.Event()
     supervise.install_signals(stop)
     tty = sys.stderr.isatty()
@@ -404,7 +429,7 @@ def replay(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, use
     from edge import record as rec
     from edge import recording, supervise
 
-    cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
+    cfg = client_config(ctx, mqtt_host, mqtt_port, user, password)
     prefix = topic_filter or f"{cfg.daemon.raw_prefix}/"
     try:
         records = [r for r in recording.read(src) if r.topic.startswith(prefix)]
