@@ -485,6 +485,75 @@ def config_example() -> None:
     click.echo(config.example(), nl=False)
 
 
+@cli.group("users")
+def users_group() -> None:
+    """Manage broker accounts: sensors, the daemon, admins (the broker.users_file)."""
+
+
+def _users_file(ctx: click.Context) -> str:
+    return load_config(ctx).broker.users_file
+
+
+@users_group.command("add")
+@click.argument("name")
+@click.option("--role", type=click.Choice(["sensor", "daemon", "admin"]), required=True)
+@click.option("--sensor", default="", help="For role sensor: the <sensor> it may publish.")
+@click.option("--password", default=None,
+              help="The password (default: generate one and print it once).")
+@click.pass_context
+def users_add(ctx: click.Context, name: str, role: str, sensor: str, password: str | None
+              ) -> None:
+    """Add or replace an account (takes effect when the broker restarts)."""
+    from edge import users
+
+    path = _users_file(ctx)
+    secret = password or users.new_password()
+    try:
+        users.add(path, name, role, sensor, secret)
+    except (EdgeError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"{name}: {role}{' for ' + sensor if sensor else ''} in {path}")
+    if password is None:
+        click.echo(f"password: {secret}")
+
+
+@users_group.command("remove")
+@click.argument("name")
+@click.pass_context
+def users_remove(ctx: click.Context, name: str) -> None:
+    """Remove an account."""
+    from edge import users
+
+    path = _users_file(ctx)
+    try:
+        found = users.remove(path, name)
+    except (EdgeError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if not found:
+        raise click.ClickException(f"no user {name!r} in {path}")
+    click.echo(f"{name}: removed from {path}")
+
+
+@users_group.command("list")
+@click.pass_context
+def users_list(ctx: click.Context) -> None:
+    """List the accounts (never the passwords)."""
+    from pathlib import Path
+
+    from edge import users
+
+    path = _users_file(ctx)
+    if not Path(path).exists():
+        click.echo(f"{path} does not exist: the broker is open to everyone")
+        return
+    try:
+        found = users.load(path)
+    except (EdgeError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    for u in found.values():
+        click.echo(f"{u.name:<20} {u.role:<7} {u.sensor}")
+
+
 @cli.group("import")
 def import_() -> None:
     """Convert real Kinect v2 data sets into edge recordings."""

@@ -44,6 +44,10 @@ class Broker:
     connect_timeout: float = _f(10.0, "close a connection that sends no CONNECT this long, s "
                                 "(amqtt; Mosquitto waits ~90 s)", 0.5, 600.0)
     mosquitto_bin: str = _f("mosquitto", "the mosquitto executable (backend mosquitto)")
+    users_file: str = _f("/etc/edge/users", "accounts and roles (edge users); while the file "
+                         "does not exist the broker is open to everyone")
+    allow_anonymous: bool = _f(True, "with a users file: may clients without an account read "
+                               "the corrected stream, edge/info and edge/status")
 
 
 @dataclass(frozen=True)
@@ -83,9 +87,12 @@ class Pipeline:
     max_bodies: int = _f(6, "most bodies per frame", 1, 64)
     window: int = _f(5, "average fit: accepted bone lengths in the moving average", 1, 1000)
     tolerance: float = _f(0.05, "average fit: relative bone-length deviation allowed", 0.0, 1.0)
-    bone_tolerance: float = _f(0.01, "edge: relative deviation from the learned bone length",
-                               0.0, 1.0)
-    bone_halflife: float = _f(3.0, "edge: half-life of the learned bone lengths, s", 0.01, 3600.0)
+    bone_tolerance: float = _f(0.002, "edge: the output holds every bone within this relative "
+                               "deviation of its learned length", 0.0, 1.0)
+    bone_samples: int = _f(20, "edge: a bone's length is the mean of its first this many tracked "
+                           "samples, then follows bone_halflife", 1, 1_000_000)
+    bone_halflife: float = _f(600.0, "edge: half-life of the learned bone lengths after "
+                              "bone_samples, s", 0.01, 1e6)
     process_noise: float = _f(6.0, "Kalman: white-acceleration density, m²/s³", 1e-6, 1e4)
     adapt_speed: float = _f(1.0, "edge: process noise grows as (speed/adapt_speed)², m/s; 0 off",
                             0.0, 100.0)

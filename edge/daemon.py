@@ -162,7 +162,11 @@ class Daemon:
         except ValueError as exc:
             log.warning("bad control request: %s", exc)
             return
-        reply_to = req.get("reply_to") or f"{CONTROL_TOPIC}/reply"
+        reply_to = str(req.get("reply_to") or f"{CONTROL_TOPIC}/reply")
+        if not reply_to.startswith(f"{CONTROL_TOPIC}/reply") or "+" in reply_to or "#" in reply_to:
+            log.warning("control request with reply_to %r outside %s/reply/: ignored",
+                        reply_to[:80], CONTROL_TOPIC)
+            return
         answer: dict[str, Any] = {"id": req.get("id"), "status": "ok", "data": None,
                                   "error": None}
         try:
@@ -188,7 +192,7 @@ class Daemon:
                 raise ConfigError(f"unknown cmd {cmd!r}; expected 'show' or 'tune'")
         except (ConfigError, OSError) as exc:
             answer.update(status="error", error=str(exc))
-        self.client.publish(str(reply_to), json.dumps(answer), qos=0)
+        self.client.publish(reply_to, json.dumps(answer), qos=0)
 
     def apply(self, cfg: config.Config) -> None:
         """Switch to new pipeline parameters live: state and output continue."""
