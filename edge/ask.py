@@ -23,7 +23,7 @@ from edge.errors import EdgeError
 SYS_CLIENTS = "$SYS/broker/clients/connected"
 
 
-class Unreachable(EdgeError):
+class UnreachableError(EdgeError):
     """The broker cannot be reached; the message names host, port and cause."""
 
 
@@ -53,16 +53,16 @@ def _connect(cfg: config.Mqtt, role: str, timeout: float) -> paho.Client:
     try:
         client.connect(cfg.host, cfg.port, keepalive=cfg.keepalive)
     except OSError as exc:
-        raise Unreachable(f"cannot reach broker {cfg.host}:{cfg.port}: "
+        raise UnreachableError(f"cannot reach broker {cfg.host}:{cfg.port}: "
                           f"{exc.strerror or exc}") from None
     client.loop_start()
     if not connected.wait(timeout):
         client.loop_stop()
-        raise Unreachable(f"broker {cfg.host}:{cfg.port} did not answer CONNECT within "
+        raise UnreachableError(f"broker {cfg.host}:{cfg.port} did not answer CONNECT within "
                           f"{timeout:g} s")
     if refused:
         client.loop_stop()
-        raise Unreachable(f"broker {cfg.host}:{cfg.port} refused the connection: {refused[0]}")
+        raise UnreachableError(f"broker {cfg.host}:{cfg.port} refused the connection: {refused[0]}")
     return client
 
 

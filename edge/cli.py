@@ -144,8 +144,11 @@ def correct(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, us
     d = daemon.Daemon(cfg, path)
     stop = threading.Event()
     supervise.install_signals(stop)
-    threading.Thread(target=lambda: (stop.wait(), d.stop()), daemon=True,
-                     name="signal-watch").start()
+    def relay() -> None:
+        stop.wait()
+        d.stop()
+
+    threading.Thread(target=relay, daemon=True, name="signal-watch").start()
     sys.exit(d.run())
 
 
@@ -280,7 +283,7 @@ def status(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, use
     while True:
         try:
             snap = ask.fetch(cfg.mqtt, timeout)
-        except ask.Unreachable as exc:
+        except ask.UnreachableError as exc:
             if as_json:
                 click.echo(json_.dumps({"healthy": False, "reachable": False,
                                         "host": cfg.mqtt.host, "port": cfg.mqtt.port,
@@ -312,7 +315,8 @@ def format_status(snap: Any, problems: list[str]) -> str:
     info = snap.info or {}
     lines = [f"edge {st.get('version', '?')} at {snap.host}:{snap.port}: "
              + ("healthy" if not problems else "UNHEALTHY"),
-             f"  broker     reachable, clients {snap.clients if snap.clients is not None else 'n/a'}",
+             "  broker     reachable, clients "
+             + (str(snap.clients) if snap.clients is not None else "n/a"),
              f"  daemon     {'online' if st.get('online') else 'offline'}, uptime "
              f"{st.get('uptime', 0):.0f} s, method {st.get('method', '?')}, "
              f"output {st.get('rate', '?')} Hz",

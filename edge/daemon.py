@@ -153,7 +153,7 @@ class Daemon:
             self.client.publish(f"{dc.corrected_prefix}/{name}/raw", msg.payload, qos=0)
 
     # -- control -------------------------------------------------------------------------
-    def _control(self, payload: bytes) -> None:
+    def _control(self, payload: bytes | bytearray) -> None:
         """``{"id", "cmd": "show"|"tune", "set": {key: value}, "persist": bool, "reply_to"}``."""
         try:
             req = json.loads(payload)

@@ -26,7 +26,7 @@ from edge.errors import FrameError
 MAGIC = "SKEL/1"
 
 # State codes. Raw: N, I, T. Corrected: T, I, F (fitted), E (estimated).
-N, I, T, F, E = 0, 1, 2, 3, 4
+N, I, T, F, E = 0, 1, 2, 3, 4  # noqa: E741 - the wire letters
 LETTERS = "NITFE"
 STATE_OF = {"N": N, "I": I, "T": T, "F": F, "E": E, "0": N, "1": I, "2": T}
 
@@ -102,12 +102,12 @@ def _header(line: str) -> tuple[int, float, dict[str, str]]:
 
 
 def parse(
-    payload: bytes | str, *, max_bodies: int = MAX_BODIES, max_bytes: int = MAX_BYTES
+    payload: bytes | bytearray | str, *, max_bodies: int = MAX_BODIES, max_bytes: int = MAX_BYTES
 ) -> Frame:
     """Parse one SKEL/1 message. Raises FrameError naming the line and the problem."""
     if len(payload) > max_bytes:
         raise FrameError(f"message of {len(payload)} bytes exceeds {max_bytes}", "oversize")
-    if isinstance(payload, bytes):
+    if isinstance(payload, (bytes, bytearray)):
         try:
             text = payload.decode("ascii")
         except UnicodeDecodeError:

@@ -8,6 +8,7 @@ import socket
 from typing import Any
 
 import paho.mqtt.client as paho
+from paho.mqtt.enums import CallbackAPIVersion
 
 from edge import config
 
@@ -20,7 +21,7 @@ def client(cfg: config.Mqtt, role: str, transport: str = "tcp") -> paho.Client:
     """
     prefix = cfg.client_id or f"edge-{role}"
     cid = f"{prefix}-{os.getpid()}-{random.randrange(1 << 16):04x}"
-    c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=cid,
+    c = paho.Client(CallbackAPIVersion.VERSION2, client_id=cid,
                     protocol=paho.MQTTv311, transport=transport)  # type: ignore[arg-type]
     if cfg.username:
         c.username_pw_set(cfg.username, cfg.password or None)

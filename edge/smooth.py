@@ -67,7 +67,7 @@ def update(x: Array, v: Array, P: Array, y: Array, S: Array, use: Mask
 
 def initial(z: Array, r2: Array, vel_var: float = 1.0) -> tuple[Array, Array, Array]:
     """A filter started at measurement ``z`` (…,J,3): P = diag(r², vel_var), zero velocity."""
-    P = np.zeros(z.shape[:-1] + (3,))
+    P = np.zeros((*z.shape[:-1], 3))
     P[..., 0] = r2
     P[..., 2] = vel_var
     return z.copy(), np.zeros_like(z), P
@@ -86,7 +86,7 @@ class KalmanBank:
         self.vv = np.zeros((slots, joints))
 
     @property
-    def P(self) -> Array:
+    def P(self) -> Array:  # noqa: N802 - the covariance is P in the literature
         """(S,J,3) covariance entries (P_pp, P_pv, P_vv), as the procedural form keeps them."""
         return np.stack([self.pp, self.pv, self.vv], axis=-1)
 
@@ -98,17 +98,31 @@ class KalmanBank:
         self.pv[rows] = 0.0
         self.vv[rows] = vel_var
 
-    def predict(self, rows: Rows, dt: Array, q: Array) -> None:
-        """x = x + v dt;  P = F P Fᵀ + Q, for ``dt`` (K,) and ``q`` (K,J) or (J,)."""
-        d = dt[:, None]
+    def predict(self, rows: Rows, dt: Array | float, q: Array) -> None:
+        """x = x + v dt;  P = F P Fᵀ + Q, for ``dt`` (K,) or one float, ``q`` (K,J) or (J,)."""
         pp, pv, vv = self.pp[rows], self.pv[rows], self.vv[rows]
-        qd = q * d
-        pp += d * (2.0 * pv + d * (vv + qd * (1.0 / 3.0)))  # + 2dt·P_pv + dt²·P_vv + q dt³/3
-        pv += d * (vv + 0.5 * qd)  # + dt·P_vv + q dt²/2
-        vv += qd  # + q dt
-        self.x[rows] += self.v[rows] * d[..., None]
+        if isinstance(dt, float):  # one step for every row: scalar coefficients, fewer calls
+            d = dt
+            a = pv * (2.0 * d)
+            a += vv * (d * d)
+            a += q * (d * d * d / 3.0)
+            pp += a  # + 2dt·P_pv + dt²·P_vv + q dt³/3
+            b = vv * d
+            b += q * (0.5 * d * d)
+            pv += b  # + dt·P_vv + q dt²/2
+            vv += q * d  # + q dt
+            x = self.x[rows]
+            x += self.v[rows] * d
+        else:
+            e = dt[:, None]
+            qd = q * e
+            pp += e * (2.0 * pv + e * (vv + qd * (1.0 / 3.0)))
+            pv += e * (vv + 0.5 * qd)
+            vv += qd
+            x = self.x[rows]
+            x += self.v[rows] * e[..., None]
         if not isinstance(rows, slice):  # an index array gathered copies: write them back
-            self.pp[rows], self.pv[rows], self.vv[rows] = pp, pv, vv
+            self.pp[rows], self.pv[rows], self.vv[rows], self.x[rows] = pp, pv, vv, x
 
     def innovation(self, rows: Rows, z: Array, r2: Array) -> tuple[Array, Array, Array]:
         """``y = z − x``, ``S = P_pp + r²`` and ``d² = |y|²/S`` for ``rows``."""
@@ -116,8 +130,12 @@ class KalmanBank:
         S = self.pp[rows] + r2
         return y, S, np.einsum("kjd,kjd->kj", y, y) / S
 
-    def update(self, rows: Rows, y: Array, S: Array, use: Mask | None) -> None:
-        """x = x + K y;  P = (I − K H) P, where ``use`` (all when None)."""
+    def update(self, rows: Rows, y: Array, S: Array, use: Mask | None
+               ) -> tuple[Array, Array]:
+        """x = x + K y;  P = (I − K H) P, where ``use`` (all when None).
+
+        Returns the gains ``(k0, k1)`` (K,J) applied to position and velocity (0 where unused).
+        """
         pp, pv, vv = self.pp[rows], self.pv[rows], self.vv[rows]
         inv = 1.0 / S if use is None else use / S
         k0 = pp * inv
@@ -130,6 +148,7 @@ class KalmanBank:
         pp *= keep
         if not isinstance(rows, slice):
             self.pp[rows], self.pv[rows], self.vv[rows] = pp, pv, vv
+        return k0, k1
 
     def extrapolate(self, rows: Rows, h: Array) -> Array:
         """Positions ``h`` (K,) seconds ahead, without changing the filters: x + v h."""

@@ -36,7 +36,7 @@ class Child:
         # the children are not the service systemd watches: keep its notify socket from them
         env = {k: v for k, v in os.environ.items()
                if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-        self.proc = subprocess.Popen(self.argv, env=env)  # noqa: S603 - our interpreter
+        self.proc = subprocess.Popen(self.argv, env=env)  # our own interpreter and arguments
         log.info("started %s (pid %d)", self.name, self.proc.pid)
 
 

@@ -82,7 +82,8 @@ def build(name: str, rows: list[tuple[str, str, str]], frame: dict[str, str]) ->
     parent = np.full(len(joints), -1, dtype=np.intp)
     for i, (joint, par, grp) in enumerate(rows):
         if grp not in GROUPS:
-            raise EdgeError(f"topology {name}: joint {joint} has group {grp!r}, not one of {GROUPS}")
+            raise EdgeError(f"topology {name}: joint {joint} has group {grp!r}, "
+                            f"not one of {GROUPS}")
         if par:
             if par not in index:
                 raise EdgeError(f"topology {name}: joint {joint} has unknown parent {par!r}")

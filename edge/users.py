@@ -41,9 +41,9 @@ RULES: dict[str | None, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # role: (may read, may write); "{sensor}" is the account's sensor
     None: (READ_ALL, ()),
     "sensor": (READ_ALL, ("skeleton/raw/{sensor}",)),
-    "daemon": (READ_ALL + ("skeleton/raw/+", "edge/control"),
+    "daemon": ((*READ_ALL, "skeleton/raw/+", "edge/control"),
                ("skeleton/corrected/#", "edge/info", "edge/status", "edge/control/reply/#")),
-    "admin": (READ_ALL + ("edge/control/reply/#",), ("edge/control",)),
+    "admin": ((*READ_ALL, "edge/control/reply/#"), ("edge/control",)),
 }
 
 

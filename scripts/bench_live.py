@@ -125,8 +125,8 @@ def scenario(backend: str, bodies: int, clients: int, duration: float) -> dict[s
             pub.publish("skeleton/raw/bench", frame.serialize(fr))
             k += 1
             if k % 30 == 0:
-                for p in rss:
-                    rss[p] = max(rss[p], rss_mb(p))
+                for p, top in rss.items():
+                    rss[p] = max(top, rss_mb(p))
             time.sleep(max(0.0, start + k / 30.0 - time.monotonic()))
         t_end = time.monotonic()
         cpu = {p: (cpu_seconds(p) - t_cpu[p]) / (t_end - t_cpu0) * 100 for p in rss}
@@ -163,7 +163,8 @@ def scenario(backend: str, bodies: int, clients: int, duration: float) -> dict[s
         expected = (t_end - t_cpu0) * 60.0
         delivered = float(np.mean([b - a for a, b in zip(n0, n1, strict=True)]) / expected)
         return {
-            "lat_p50": float(np.percentile(lat, 50)) * 1e3, "lat_p99": float(np.percentile(lat, 99)) * 1e3,
+            "lat_p50": float(np.percentile(lat, 50)) * 1e3,
+            "lat_p99": float(np.percentile(lat, 99)) * 1e3,
             "raw_p50": float(np.percentile(raw_lat, 50)) * 1e3,
             "raw_p99": float(np.percentile(raw_lat, 99)) * 1e3,
             "gap_p99": float(np.percentile(gaps, 99)) * 1e3, "gap_max": float(gaps.max()) * 1e3,

@@ -24,9 +24,9 @@ def test_defaults_and_example_round_trip(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("data", "words"), [
-    ({"pipeline": {"rate": 0}}, "pipeline.rate = 0: expected float from 1 to 500"),
+    ({"pipeline": {"rate": 0}}, r"pipeline\.rate = 0: expected float from 1 to 500"),
     ({"pipeline": {"rate": "fast"}}, "pipeline.rate = 'fast'"),
-    ({"pipeline": {"method": "magic"}}, "one of 'edge', 'paper'"),
+    ({"pipeline": {"method": "magic"}}, r"one of 'edge', 'paper'"),
     ({"pipeline": {"rtae": 1}}, "unknown key pipeline.rtae"),
     ({"pipline": {}}, r"unknown section \[pipline\]"),
     ({"broker": {"port": 70000}}, "broker.port = 70000"),
@@ -42,9 +42,9 @@ def test_bad_values_are_refused_by_name(data: dict[str, dict[str, object]], word
 def test_overrides_parse_strings_all_or_nothing() -> None:
     cfg = config.with_overrides(config.Config(), {"pipeline.rate": "30", "http.enabled": "off"})
     assert cfg.pipeline.rate == 30.0 and cfg.http.enabled is False
-    with pytest.raises(ConfigError, match="pipeline.gate"):
+    with pytest.raises(ConfigError, match=r"pipeline\.gate"):
         config.with_overrides(cfg, {"pipeline.rate": "50", "pipeline.gate": "-1"})
-    with pytest.raises(ConfigError, match="section.key"):
+    with pytest.raises(ConfigError, match=r"section\.key"):
         config.with_overrides(cfg, {"rate": "50"})
 
 

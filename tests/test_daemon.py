@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import BrokerProcess, PahoClient
 
 from edge import frame, sensor
 from edge.cli import cli
-from conftest import BrokerProcess, PahoClient
 
 RAW = "skeleton/raw/k1"
 OUT = "skeleton/corrected/k1"

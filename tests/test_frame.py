@@ -57,7 +57,10 @@ def test_garbage_raises_frame_error_only(data: bytes) -> None:
     try:
         frame.parse(data)
     except FrameError as exc:
-        assert exc.reason
+        reason = exc.reason
+    else:
+        reason = "parsed"
+    assert reason
 
 
 def test_missing_joints_are_not_tracked_and_numeric_states() -> None:
