@@ -171,7 +171,7 @@ def _appliance(ctx: click.Context, backend: str | None, host: str | None, port: 
     b = cfg.broker
     cpath = ctx.find_root().params.get("config_path")
     broker_args = ["broker", "--backend", b.backend, "--host", b.host, "--port", str(b.port),
-                   "--ws-port", str(b.ws_port)]
+                   "--ws-port", str(b.ws_port), "--http-port", str(cfg.http.port)]
     local = "127.0.0.1" if b.host in ("0.0.0.0", "::", "") else b.host
     children = [
         supervise.Child("broker", supervise.edge_argv(cpath, *broker_args)),
