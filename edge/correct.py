@@ -1,22 +1,34 @@
 """Correct a body's proportions and estimate its hidden joints (the paper's stage 1, and edge's).
 
 Pure functions over a batch of K bodies of one topology: ``xyz (K,J,3)`` metres, ``state (K,J)``
-codes from ``edge.frame``. Bones are handled as vectors ``D (K,B,3)`` from parent to child;
-positions are rebuilt root to leaves with ``X = X_root + path @ D`` so a corrected bone carries
-its whole subtree (paper §3.2). No I/O, no clocks, no logging.
+codes from ``edge.frame``. Bones are vectors ``D (K,B,3)`` from parent to child; positions are
+rebuilt root to leaves with ``X = X_root + path @ D``, so a scaled bone carries its subtree.
+
+* The paper (§3.2–3.3): ``average_fit`` and ``paper_positions``, joint by joint from the root.
+* edge: ``learn_lengths`` (a median, then a slow clipped average), ``body_axes`` (the body
+  frame, one hip enough), ``anchors``/``swing``/``rebuild_hidden`` (hidden joints hung off their
+  nearest seen ancestor along their last seen directions), ``hold_lengths`` (the output held in
+  proportion), over index ``tables`` built once per topology.
+
+No I/O, no clocks, no logging.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import numpy.typing as npt
 
+from edge.frame import T
 from edge.topology import Topology
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
+
+SHORT = 0.25  # hold_lengths: a bone shorter than this part of its length has lost its direction
 
 _LIMB_GROUPS = ("arm", "hand", "leg", "foot")
 
@@ -26,25 +38,17 @@ def bone_vectors(xyz: Array, topo: Topology) -> Array:
     return xyz[:, topo.child_sel] - np.take(xyz, topo.bone_parent, axis=1)
 
 
-def assemble(root: Array, bones: Array, topo: Topology) -> Array:
-    """Rebuild (K,J,3) positions from the root (K,3) and bone vectors (K,B,3): X = X₀ + path·D."""
-    return root[:, None, :] + np.matmul(topo.path, bones)
-
-
 def lengths(bones: Array) -> Array:
     """(K,B,3) → (K,B) Euclidean lengths, m."""
-    return np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    out: Array = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    return out
 
 
 def unit(v: Array, eps: float = 1e-9) -> Array:
     """Normalise the last axis; zero vectors stay zero."""
     n = np.sqrt(np.einsum("...d,...d->...", v, v))[..., None]
-    return v / np.maximum(n, eps)
-
-
-def scale_to(bones: Array, length: Array, target: Array) -> Array:
-    """Scale bone vectors of ``length`` (K,B) to ``target`` (K,B) along their own direction."""
-    return bones * (target / np.maximum(length, 1e-9))[..., None]
+    out: Array = v / np.maximum(n, eps)
+    return out
 
 
 def average_fit(length: Array, mean: Array, count: Array, window: int, tolerance: float
@@ -59,60 +63,6 @@ def average_fit(length: Array, mean: Array, count: Array, window: int, tolerance
     off = np.abs(length - mean) > tolerance * mean
     fit = off & ~filling
     return ~fit, fit
-
-
-def body_frame(xyz: Array, topo: Topology) -> tuple[Array, Mask]:
-    """Rotation (K,3,3) from body to camera axes, built from the torso, and a validity mask.
-
-    Columns: x from the left hip to the right hip, y from the pelvis up the spine, z = x × y.
-    A frame whose axes are degenerate (joints on top of each other) is flagged invalid.
-    """
-    if len(xyz) == 1:
-        return _body_frame_one(xyz[0], topo)
-    o, u, left, right = topo.frame_joints
-    y = xyz[:, u] - xyz[:, o]
-    x = xyz[:, right] - xyz[:, left]
-    ny = np.sqrt(np.einsum("kd,kd->k", y, y))
-    y /= np.maximum(ny, 1e-9)[:, None]
-    x -= np.einsum("kd,kd->k", x, y)[:, None] * y  # Gram–Schmidt: x ⟂ y
-    nx = np.sqrt(np.einsum("kd,kd->k", x, x))
-    x /= np.maximum(nx, 1e-9)[:, None]
-    rot = np.empty((len(xyz), 3, 3))
-    rot[:, :, 0] = x
-    rot[:, :, 1] = y
-    # z = x × y, written out (np.cross costs more than the rest of this function)
-    rot[:, 0, 2] = x[:, 1] * y[:, 2] - x[:, 2] * y[:, 1]
-    rot[:, 1, 2] = x[:, 2] * y[:, 0] - x[:, 0] * y[:, 2]
-    rot[:, 2, 2] = x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]
-    ok = (ny > 0.05) & (nx > 0.02)
-    return rot, ok
-
-
-def _body_frame_one(xyz: Array, topo: Topology) -> tuple[Array, Mask]:
-    """``body_frame`` for one body in plain floats: the same maths, a tenth of the overhead."""
-    o, u, left, right = (xyz[j].tolist() for j in topo.frame_joints)
-    y0, y1, y2 = u[0] - o[0], u[1] - o[1], u[2] - o[2]
-    ny = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-    s = 1.0 / max(ny, 1e-9)
-    y0, y1, y2 = y0 * s, y1 * s, y2 * s
-    x0, x1, x2 = right[0] - left[0], right[1] - left[1], right[2] - left[2]
-    d = x0 * y0 + x1 * y1 + x2 * y2
-    x0, x1, x2 = x0 - d * y0, x1 - d * y1, x2 - d * y2  # Gram–Schmidt: x ⟂ y
-    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    s = 1.0 / max(nx, 1e-9)
-    x0, x1, x2 = x0 * s, x1 * s, x2 * s
-    rot = np.array([[[x0, y0, x1 * y2 - x2 * y1],
-                     [x1, y1, x2 * y0 - x0 * y2],
-                     [x2, y2, x0 * y1 - x1 * y0]]])  # columns x, y, z = x × y
-    return rot, np.array([ny > 0.05 and nx > 0.02])
-
-
-def frame_ok(state: npt.NDArray[np.int8], topo: Topology, tracked: int) -> Mask:
-    """(K,) True where all four body-frame joints have state ≥ ``tracked``."""
-    if len(state) == 1:
-        row = state[0]
-        return np.array([min(int(row[j]) for j in topo.frame_joints) >= tracked])
-    return np.all(np.take(state, topo.frame_joints, axis=1) >= tracked, axis=-1)
 
 
 def limb_bones(topo: Topology) -> Mask:
@@ -136,40 +86,283 @@ def depth_levels(topo: Topology) -> list[npt.NDArray[np.intp]]:
     return [np.flatnonzero(bone_depth == d) for d in range(1, int(bone_depth.max()) + 1)]
 
 
-def estimate_paper(bones: Array, hidden: Mask, mean_len: Array, last_dir: Array,
-                   topo: Topology) -> Array:
-    """The paper's estimate (Algorithm 2) of hidden bones, root to leaves.
+# -- edge's correction: tables, learned lengths, body axes, hidden joints, length hold ----------
+@dataclass(frozen=True, eq=False)
+class Tables:
+    """Index arrays derived from a topology once, for the vectorised edge path.
 
-    A hidden limb bone takes its parent bone's current direction; any other hidden bone keeps
-    its own last direction; either at the average length. ``hidden (K,B)``, ``mean_len (K,B)``,
-    ``last_dir (K,B,3)`` unit vectors. Returns new bone vectors (K,B,3).
+    Attributes:
+        child, parent: (B,) joints at the two ends of each bone; ``child_sel`` the same as a
+            slice when that is possible (a view instead of a gather).
+        bone_of: (J,) the bone ending at each joint (-1 for the root).
+        depth_of: (J,J) float, depth + 1 of ``a`` where ``a`` is ``j`` or lies on root → j, else 0.
+        path: (J,B) float, as ``Topology.path``.
+        hips: (left bone, right bone) indices of the bones root → hip.
+        mirror: (B,) each bone's left/right twin (itself for bones on the midline).
+        leads: (B+1,) bones long and steady enough to carry hidden bones below them with
+            their swing: upper arms, forearms, thighs, shins (a hand bone is too short and
+            noisy); the last entry, False, answers for bone index -1 (the root).
+        bones: (1,B) bone indices, for gathers by bone.
     """
-    out = bones.copy()
-    limb = limb_bones(topo)
-    pb = parent_bone(topo)
-    for level in depth_levels(topo):
-        h = hidden[:, level]
-        if not h.any():
+
+    child: npt.NDArray[np.intp]
+    child_sel: slice | npt.NDArray[np.intp]
+    parent: npt.NDArray[np.intp]
+    bone_of: npt.NDArray[np.intp]
+    depth_of: Array
+    path: Array
+    hips: tuple[int, int]
+    mirror: npt.NDArray[np.intp]
+    leads: Mask
+    bones: npt.NDArray[np.intp]
+
+    @property
+    def n_bones(self) -> int:
+        return len(self.child)
+
+
+def _twin_name(name: str) -> str:
+    if "Left" in name:
+        return name.replace("Left", "Right")
+    return name.replace("Right", "Left")
+
+
+@cache
+def tables(topo: Topology) -> Tables:
+    """The Tables of a topology (cached per topology object)."""
+    J = topo.n_joints
+    bone_of = np.full(J, -1, dtype=np.intp)
+    bone_of[topo.bone_child] = np.arange(topo.n_bones)
+    ancestor = np.eye(J, dtype=bool) | (topo.path[:, bone_of.clip(0)] > 0) & (bone_of >= 0)
+    depth_of = ancestor * ancestor.sum(axis=1).astype(np.float64)[None, :]
+    _, _, left, right = topo.frame_joints
+    twin = [topo.index.get(_twin_name(j), i) for i, j in enumerate(topo.joints)]
+    mirror = bone_of[np.array(twin)[topo.bone_child]]
+    leads = np.array([topo.group[c] in ("arm", "leg") for c in topo.bone_child.tolist()]
+                     + [False])
+    return Tables(topo.bone_child, topo.child_sel, topo.bone_parent, bone_of, depth_of,
+                  np.ascontiguousarray(topo.path), (int(bone_of[left]), int(bone_of[right])),
+                  mirror, leads, np.arange(topo.n_bones)[None])
+
+
+def with_mirror(L: Array, n: Array, body_dir: Array, known: Mask, tb: Tables,
+                trust: float = 1.0) -> tuple[Array, Mask, Array, Mask]:
+    """Fill bones never seen from their left/right twin (the body is symmetric to a per cent
+    or two): its length once the twin has ``trust`` samples, and its direction in the body
+    frame mirrored (body x flipped). Returns (L, has a length, body_dir, known) (K,B…)."""
+    m = tb.mirror
+    own = n > 0
+    twin = (n[:, m] >= trust) & ~own
+    L = np.where(twin, L[:, m], L)
+    flip = body_dir[:, m] * np.array([-1.0, 1.0, 1.0])
+    body_dir = np.where(known[..., None], body_dir, flip)
+    return L, own | twin, body_dir, known | known[:, m]
+
+
+def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, rate: float,
+                  outlier: float = 0.2) -> tuple[Array, Array]:
+    """Learn each bone's length from the samples ``length`` where ``use`` (K,B).
+
+    While a bone has fewer samples than its buffer ``first`` (K,B,W) holds, each sample goes
+    into the buffer and the length is their median (robust: a glitch reported as tracked, or a
+    joint bunched onto its neighbour, does not become the bone). After that, an exponential
+    average with weight ``rate`` whose every pull is clipped to ±``outlier``·L:
+    L = L + rate · clip(ℓ − L, ±outlier·L). ``first`` is updated in place (unfilled slots hold
+    +∞); ``n`` counts samples. Returns new (L, n).
+    """
+    W = first.shape[-1]
+    early = n < W
+    if early.any():
+        add = use & early
+        k, b = np.nonzero(add)
+        first[k, b, n[k, b].astype(np.intp)] = length[k, b]
+        n = n + add
+        srt = np.sort(first, axis=-1)
+        mid = ((np.clip(n, 1.0, W) - 1.0) // 2).astype(np.intp)  # the lower median
+        med = np.take_along_axis(srt, mid[..., None], axis=-1)[..., 0]
+        L = np.where(early & (n > 0), med, L)
+        use = use & ~early
+        if not use.any():
+            return L, n
+    lim = outlier * L
+    pull = np.minimum(np.maximum(length - L, -lim), lim)
+    return L + (rate * use) * pull, n + use
+
+
+def body_axes(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known: Mask,
+              prev: Array, topo: Topology) -> Array:
+    """Rotation (K,3,3) from body to camera axes; columns x (left → right hip), y (up the
+    spine), z = x × y.
+
+    Works with one hip hidden: each tracked hip gives its own estimate of x, turning the
+    horizontal part of its bone (root → hip) back by the angle α that bone was learned at in
+    the body frame, ``hip_dir`` (K,2,3) for the left and right hip bones:
+    x = d cos α + (y × d) sin α. Where the spine or both hips are not tracked, ``prev`` stands.
+    """
+    if len(xyz) == 1:
+        return body_axes_one(xyz[0], state[0], hip_dir[0], hip_known[0], prev, topo)
+    o, u, left, right = topo.frame_joints
+    y = xyz[:, u] - xyz[:, o]
+    y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-9)
+    d = np.stack([xyz[:, left] - xyz[:, o], xyz[:, right] - xyz[:, o]], axis=1)  # (K,2,3)
+    d = d - np.einsum("khd,kd->kh", d, y)[..., None] * y[:, None]  # part ⟂ y
+    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    default = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # untaught: the hips along ±x
+    h = np.where(hip_known[..., None], hip_dir, default)
+    alpha = np.arctan2(h[..., 2], h[..., 0])
+    yd = np.cross(y[:, None], d)
+    x_est = d * np.cos(alpha)[..., None] + yd * np.sin(alpha)[..., None]
+    tracked = state == T
+    w = tracked[:, [left, right]] & tracked[:, [o]]
+    x = np.einsum("kh,khd->kd", w.astype(np.float64), x_est)
+    nx = np.linalg.norm(x, axis=-1, keepdims=True)
+    x = x / np.maximum(nx, 1e-9)
+    rot = np.stack([x, y, np.cross(x, y)], axis=-1)
+    ok = w.any(axis=1) & tracked[:, u] & tracked[:, o] & (nx[:, 0] > 0.5)
+    return np.where(ok[:, None, None], rot, prev)
+
+
+def body_axes_one(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known: Mask,
+                  prev: Array, topo: Topology) -> Array:
+    """``body_axes`` for one body (``xyz (J,3)``, ``hip_dir (2,3)``, ``prev (1,3,3)``) in plain
+    floats: the same maths, a fraction of the calls."""
+    o, u, left, right = topo.frame_joints
+    st = state.tolist()
+    if st[o] != T or st[u] != T or (st[left] != T and st[right] != T):
+        return prev
+    P = xyz.tolist()
+    po, pu = P[o], P[u]
+    y0, y1, y2 = pu[0] - po[0], pu[1] - po[1], pu[2] - po[2]
+    s = 1.0 / max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), 1e-9)
+    y0, y1, y2 = y0 * s, y1 * s, y2 * s
+    hd, hk = hip_dir.tolist(), hip_known.tolist()
+    x0 = x1 = x2 = 0.0
+    for side, j, sign in ((0, left, -1.0), (1, right, 1.0)):
+        if st[j] != T:
             continue
-        own = last_dir[:, level]
-        par = pb[level]
-        has_par = limb[level] & (par >= 0)
-        along = np.where(has_par[None, :, None], unit(out[:, np.maximum(par, 0)]), own)
-        est = along * mean_len[:, level, None]
-        out[:, level] = np.where(h[..., None], est, out[:, level])
+        p = P[j]
+        d0, d1, d2 = p[0] - po[0], p[1] - po[1], p[2] - po[2]
+        k = d0 * y0 + d1 * y1 + d2 * y2
+        d0, d1, d2 = d0 - k * y0, d1 - k * y1, d2 - k * y2  # the part ⟂ y
+        s = 1.0 / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-9)
+        d0, d1, d2 = d0 * s, d1 * s, d2 * s
+        a = math.atan2(hd[side][2], hd[side][0]) if hk[side] else (0.0 if sign > 0 else math.pi)
+        c, sn = math.cos(a), math.sin(a)
+        # x += d cos α + (y × d) sin α
+        x0 += d0 * c + (y1 * d2 - y2 * d1) * sn
+        x1 += d1 * c + (y2 * d0 - y0 * d2) * sn
+        x2 += d2 * c + (y0 * d1 - y1 * d0) * sn
+    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    if nx < 0.5:
+        return prev
+    x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+    return np.array([[[x0, y0, x1 * y2 - x2 * y1],
+                      [x1, y1, x2 * y0 - x0 * y2],
+                      [x2, y2, x0 * y1 - x1 * y0]]])  # columns x, y, z = x × y
+
+
+def anchors(hidden: Mask, tb: Tables) -> npt.NDArray[np.intp]:
+    """(K,J) for each joint the deepest ancestor-or-self that is not hidden (the root never is).
+
+    ``tb.depth_of`` holds depth + 1 of a where a is an ancestor-or-self of j, else 0; the root
+    column is always positive, so argmax finds the deepest ancestor not hidden."""
+    return np.argmax(tb.depth_of * ~hidden[:, None, :], axis=-1)  # type: ignore[no-any-return]
+
+
+def swing(a: Array, b: Array, v: Array) -> Array:
+    """Turn ``v`` by the smallest rotation taking unit ``a`` onto unit ``b`` (all (K,B,3)).
+
+    That rotation is R = I − (a+b)(a+b)ᵀ/(1 + a·b) + 2 b aᵀ (it maps a to b and fixes a × b),
+    so R v = v − s (a+b) + 2 (a·v) b with s = (a+b)·v / (1 + a·b). Bounded as a → −b, where
+    the rotation is undefined: |s (a+b)| ≤ 2 |v|.
+    """
+    ab = a + b
+    c = np.einsum("kbd,kbd->kb", a, b)
+    c += 1.0
+    s = np.einsum("kbd,kbd->kb", ab, v)
+    s /= np.maximum(c, 1e-9)
+    av = np.einsum("kbd,kbd->kb", a, v)
+    av *= 2.0
+    out: Array = v - s[..., None] * ab
+    out += av[..., None] * b
     return out
 
 
-def estimate_edge(bones: Array, hidden: Mask, length: Array, body_dir: Array, rot: Array,
-                  known: Mask) -> Array:
-    """edge's estimate of hidden bones: keep each bone's last observed direction in the body frame.
+def rebuild_hidden(z: Array, hidden: Mask, est: Array, tb: Tables,
+                   a: npt.NDArray[np.intp] | None = None) -> Array:
+    """Place hidden joints from their nearest seen ancestor along estimated bones.
 
-    ``body_dir (K,B,3)`` is the unit direction last observed, expressed in body axes; ``rot
-    (K,3,3)`` maps body axes to camera axes now, so a turning torso carries hidden limbs with it
-    and a hidden forearm keeps its last angle. ``known (K,B)`` marks bones ever observed; hidden
-    bones never observed are left as measured. Returns new bone vectors (K,B,3).
+    ``z (K,J,3)`` positions (garbage where hidden), ``est (K,B,3)`` bone vectors to use for bones
+    whose child is hidden. A hidden joint j with seen ancestor a goes to
+    X_j = z_a + Σ_{bones a→j} est_b = z_a + C_j − C_a with C = path · (est where hidden).
+    Seen joints keep their positions, so a seen joint below a hidden one is never moved.
+    ``a`` are the anchors when already known.
     """
-    d = np.matmul(body_dir, np.swapaxes(rot, -1, -2))  # d = R · u, row-vector form
-    est = d * length[..., None]
-    use = hidden & known
-    return np.where(use[..., None], est, bones)
+    C = np.matmul(tb.path, est * hidden[:, tb.child_sel, None])
+    if a is None:
+        a = anchors(hidden, tb)
+    D = z - C
+    X = D[np.arange(len(z))[:, None], a]
+    X += C
+    return np.where(hidden[..., None], X, z)
+
+
+def hold_lengths(pos: Array, lo: Array, hi: Array, tb: Tables, prev: Array | None = None
+                 ) -> Array:
+    """Hold every bone's length within [lo, hi] (K,B), root to leaves.
+
+    Each bone keeps its direction and is scaled into its range, carrying its subtree with it:
+    X = X_root + path · (D · clip(ℓ, lo, hi)/ℓ). Bones not held have lo = 0, hi = ∞. A bone
+    shrunk below ``SHORT`` of its length (a hidden joint estimated onto a seen one) has no
+    direction worth stretching: it takes its direction from ``prev`` (K,J,3), the positions
+    shown last, when given.
+    """
+    bones = pos[:, tb.child_sel] - np.take(pos, tb.parent, axis=1)
+    ln = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    if prev is not None:
+        short = ln < SHORT * lo
+        if short.any():
+            old = prev[:, tb.child_sel] - np.take(prev, tb.parent, axis=1)
+            bones = np.where(short[..., None], old, bones)
+            ln = np.where(short, np.sqrt(np.einsum("kbd,kbd->kb", old, old)), ln)
+    scale = np.minimum(np.maximum(ln, lo), hi)
+    scale /= np.maximum(ln, 1e-12)
+    bones *= scale[..., None]
+    out: Array = np.matmul(tb.path, bones)
+    out += pos[:, :1]
+    return out
+
+
+def paper_positions(xyz: Array, tracked: Mask, mean: Array, has: Mask, filled: Mask,
+                    last_dir: Array, tolerance: float, topo: Topology
+                    ) -> tuple[Array, Mask, Mask]:
+    """The paper's correction (§3.2–3.3), joint by joint from the root to the leaves.
+
+    A tracked joint keeps its position unless its distance to its (corrected) parent is more
+    than ``tolerance`` off the average (``filled`` windows only): then it is set at the average
+    distance along the same direction (average fit). A joint that is not tracked is estimated at
+    the average distance from its parent along its parent bone's direction (limbs) or its own
+    last tracked direction (Algorithm 2). ``mean, has, filled (K,B)``, ``last_dir (K,B,3)``.
+    Returns positions (K,J,3) and the fitted and estimated masks (K,B).
+    """
+    X = xyz.copy()
+    limb = limb_bones(topo)
+    pb = parent_bone(topo)
+    hidden = ~tracked[:, topo.bone_child] & has
+    fit = np.zeros_like(hidden)
+    for level in depth_levels(topo):
+        c, p = topo.bone_child[level], topo.bone_parent[level]
+        P = X[:, p]
+        d = xyz[:, c] - P
+        ln = np.sqrt(np.einsum("kbd,kbd->kb", d, d))
+        m = mean[:, level]
+        f = tracked[:, c] & has[:, level] & filled[:, level] & (np.abs(ln - m) > tolerance * m)
+        fitted = P + d * (m / np.maximum(ln, 1e-9))[..., None]
+        par = pb[level]
+        up = unit(P - X[:, topo.bone_parent[np.maximum(par, 0)]])
+        along = np.where((limb[level] & (par >= 0))[None, :, None], up, last_dir[:, level])
+        est = P + along * m[..., None]
+        h = hidden[:, level]
+        X[:, c] = np.where(h[..., None], est, np.where(f[..., None], fitted, xyz[:, c]))
+        fit[:, level] = f & ~h
+    return X, fit, hidden

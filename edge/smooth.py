@@ -9,7 +9,8 @@ Motion model over a step dt with white acceleration of density q (m²/s³):
     F = [[1, dt], [0, 1]],  Q = q [[dt³/3, dt²/2], [dt²/2, dt]].
 The procedural form ``predict``/``innovation``/``update`` is the reference; ``KalmanBank`` is a
 thin class over it (a test checks both agree, and that both agree with a per-joint 6-state
-filter written with plain matrices).
+filter written with plain matrices). ``rts`` is the Rauch–Tung–Striebel backward step for the
+offline smoother (``edge.offline``).
 """
 
 from __future__ import annotations
@@ -62,6 +63,36 @@ def update(x: Array, v: Array, P: Array, y: Array, S: Array, use: Mask
     out[..., 0] = (1.0 - k0) * P[..., 0]
     out[..., 1] = (1.0 - k0) * P[..., 1]
     out[..., 2] = P[..., 2] - k1 * P[..., 1]
+    return x, v, out
+
+
+def rts(xf: Array, vf: Array, Pf: Array, xp: Array, vp: Array, Pp: Array, dt: float,
+        xs: Array, vs: Array, Ps: Array) -> tuple[Array, Array, Array]:
+    """One Rauch–Tung–Striebel step back in time (Rauch, Tung, Striebel 1965).
+
+    From the filtered state at k (``xf, vf, Pf``), the prediction from k to k+1 over ``dt``
+    (``xp, vp, Pp``) and the smoothed state at k+1 (``xs, vs, Ps``), the smoothed state at k:
+        C = P_f Fᵀ P_p⁻¹;  x_s(k) = x_f + C (x_s(k+1) − x_p);  P_s(k) = P_f + C (P_s − P_p) Cᵀ,
+    with 2×2 covariances per joint (``P (…,J,3)`` as everywhere here).
+    """
+    a, b, c = Pf[..., 0], Pf[..., 1], Pf[..., 2]
+    p, r, s = Pp[..., 0], Pp[..., 1], Pp[..., 2]
+    inv = 1.0 / np.maximum(p * s - r * r, 1e-30)
+    m00, m01, m10, m11 = a + b * dt, b, b + c * dt, c  # P_f Fᵀ
+    c00 = (m00 * s - m01 * r) * inv  # C = (P_f Fᵀ) P_p⁻¹
+    c01 = (m01 * p - m00 * r) * inv
+    c10 = (m10 * s - m11 * r) * inv
+    c11 = (m11 * p - m10 * r) * inv
+    dx, dv = xs - xp, vs - vp
+    x = xf + c00[..., None] * dx + c01[..., None] * dv
+    v = vf + c10[..., None] * dx + c11[..., None] * dv
+    e0, e1, e2 = Ps[..., 0] - p, Ps[..., 1] - r, Ps[..., 2] - s  # D = P_s − P_p
+    t00, t01 = c00 * e0 + c01 * e1, c00 * e1 + c01 * e2  # C D
+    t10, t11 = c10 * e0 + c11 * e1, c10 * e1 + c11 * e2
+    out = np.empty_like(Pf)
+    out[..., 0] = a + t00 * c00 + t01 * c01  # + C D Cᵀ
+    out[..., 1] = b + t00 * c10 + t01 * c11
+    out[..., 2] = c + t10 * c10 + t11 * c11
     return x, v, out
 
 

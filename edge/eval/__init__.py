@@ -1,0 +1,1 @@
+"""``edge eval``: ground truth, a simulated Kinect v2, baselines, metrics and the quality report."""
