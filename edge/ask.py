@@ -94,6 +94,9 @@ def fetch(cfg: config.Mqtt, timeout: float = 2.0) -> Snapshot:
     client.loop_stop()
     client.disconnect()
     snap.received_at = time.time()
+    broker = (snap.status or {}).get("broker")
+    if snap.clients is None and isinstance(broker, dict) and isinstance(broker.get("clients"), int):
+        snap.clients = broker["clients"]  # $SYS is not readable to anonymous under accounts
     return snap
 
 

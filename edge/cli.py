@@ -68,7 +68,7 @@ def clean(ctx: click.Context, src: str, dst: str, rate: float | None, method: st
         if smooth:
             from edge import offline
 
-            out = offline.smooth_records(list(out), cfg)
+            out = iter(offline.smooth_records(list(out), cfg))
         with recording.atomic_writer(dst) as writer:
             writer.write_all(out)
     except EdgeError as exc:
@@ -662,6 +662,42 @@ def broker_(ctx: click.Context, backend: str | None, host: str | None, port: int
     except EdgeError as exc:
         raise click.ClickException(str(exc)) from None
     sys.exit(code)
+
+
+@cli.command("eval")
+@click.option("--bvh", "bvh_files", multiple=True, type=click.Path(exists=True, dir_okay=False),
+              help="More mocap (BVH) to evaluate on, beside the bundled sets; repeatable.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="out/eval",
+              show_default=True, help="Where report.md and the PNGs go.")
+@click.option("--quick", is_flag=True, help="One short clip per set (for a fast look).")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), default=None,
+              help="Shared data (mocap, real recordings); default $EDGE_SHARED_DATA or "
+                   "../shared/data beside the repository.")
+@click.option("--no-plots", is_flag=True, help="Only the tables.")
+@click.pass_context
+def eval_(ctx: click.Context, bvh_files: tuple[str, ...], out_dir: str, quick: bool,
+          data_dir: str | None, no_plots: bool) -> None:
+    """Measure edge against the baselines on simulated Kinect data and real recordings."""
+    from pathlib import Path
+
+    from edge.eval import report
+
+    cfg = load_config(ctx)
+    data = Path(data_dir) if data_dir else report.shared_data()
+    if data is None:
+        click.echo("no shared data found: only --bvh files and the bundled recordings",
+                   err=True)
+    try:
+        ev = report.run_report(Path(out_dir), [Path(p) for p in bvh_files], quick=quick,
+                               cfg=cfg, data=data, log=lambda s: click.echo(s, err=True),
+                               plots=not no_plots)
+    except (EdgeError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if not ev.sets and not ev.real:
+        raise click.ClickException("nothing to evaluate: no mocap and no recordings found")
+    click.echo(report.render(ev))
+    click.echo(f"wrote {out_dir}/report.md" + ("" if no_plots else " and the figures"),
+               err=True)
 
 
 def main() -> None:

@@ -48,6 +48,17 @@ class Broker:
                          "does not exist the broker is open to everyone")
     allow_anonymous: bool = _f(True, "with a users file: may clients without an account read "
                                "the corrected stream, edge/info and edge/status")
+    tls_port: int = _f(0, "MQTT over TLS port (tls_cert and tls_key needed); 0 turns the "
+                       "listener off", 0, 65535)
+    tls_cert: str = _f("", "TLS certificate chain (PEM file) of the tls_port listener")
+    tls_key: str = _f("", "TLS private key (PEM file) of the tls_port listener")
+    max_publish_rate: float = _f(200.0, "PUBLISH packets a second one client may keep sending; "
+                                 "faster ones are held back (amqtt; 0 off; loopback clients and "
+                                 "the daemon's account are exempt)", 0.0, 100_000.0)
+    publish_burst: int = _f(200, "PUBLISH packets a client may send at once above "
+                            "max_publish_rate", 1, 100_000)
+    max_connections_per_address: int = _f(32, "most clients from one source address (amqtt; "
+                                          "loopback is exempt)", 1, 100_000)
 
 
 @dataclass(frozen=True)
@@ -86,33 +97,39 @@ class Pipeline:
     timeout: float = _f(0.5, "a body silent this long is sent once as lost, s", 0.05, 60.0)
     max_bodies: int = _f(6, "most bodies per frame", 1, 64)
     window: int = _f(5, "average fit: accepted bone lengths in the moving average", 1, 1000)
-    tolerance: float = _f(0.05, "average fit: relative bone-length deviation allowed", 0.0, 1.0)
+    tolerance: float = _f(0.05, "average fit: relative bone-length deviation allowed (edge marks "
+                          "a tracked bone off by more as fitted)", 0.0, 1.0)
     bone_tolerance: float = _f(0.002, "edge: the output holds every bone within this relative "
                                "deviation of its learned length", 0.0, 1.0)
-    bone_samples: int = _f(20, "edge: a bone's length is the mean of its first this many tracked "
-                           "samples, then follows bone_halflife", 1, 1_000_000)
-    bone_halflife: float = _f(600.0, "edge: half-life of the learned bone lengths after "
+    bone_samples: int = _f(7, "edge: a bone's length is the median of its first this many "
+                           "samples, then follows bone_halflife", 1, 1000)
+    bone_halflife: float = _f(60.0, "edge: half-life of the learned bone lengths after "
                               "bone_samples, s", 0.01, 1e6)
-    process_noise: float = _f(6.0, "Kalman: white-acceleration density, m²/s³", 1e-6, 1e4)
-    adapt_speed: float = _f(1.0, "edge: process noise grows as (speed/adapt_speed)², m/s; 0 off",
-                            0.0, 100.0)
+    process_noise: float = _f(1.0, "Kalman: white-acceleration density, m²/s³", 1e-6, 1e4)
+    adapt_speed: float = _f(1.0, "edge: process noise grows by (speed/adapt_speed)², to 4× at "
+                            "most, m/s; 0 off", 0.0, 100.0)
     noise_tracked: float = _f(0.008, "measurement noise of a tracked joint, m (1 σ)", 1e-5, 1.0)
-    noise_inferred: float = _f(0.04, "measurement noise of an inferred joint, m (1 σ)", 1e-5, 1.0)
+    noise_inferred: float = _f(0.02, "measurement noise of an inferred joint, m (1 σ)", 1e-5, 1.0)
     noise_estimated: float = _f(0.06, "measurement noise of an estimated joint, m (1 σ)",
                                 1e-5, 1.0)
-    gate: float = _f(5.0, "edge: reject a measurement this many σ off the prediction; 0 off",
-                     0.0, 1000.0)
-    gate_reset: int = _f(4, "edge: accept again after this many rejections in a row", 1, 1000)
+    gate: float = _f(12.0, "edge: a measurement more than this many σ off the prediction counts "
+                     "as that much noisier (soft gate); 0 off", 0.0, 1000.0)
     max_predict: float = _f(0.1, "longest prediction past the newest frame, s", 0.0, 2.0)
-    lead: float = _f(0.0, "extra prediction ahead of the estimated capture time, s", -1.0, 1.0)
-    blend: float = _f(0.03, "edge: a correction is blended into the shown pose over this time "
+    lead: float = _f(0.01, "edge: extra prediction ahead of the estimated capture time, s",
+                     -1.0, 1.0)
+    blend: float = _f(0.02, "edge: a correction is blended into the shown pose over this time "
                       "constant instead of jumping, s; 0 off", 0.0, 1.0)
-    torso_noise: float = _f(0.4, "process-noise factor for torso joints", 0.0, 100.0)
-    head_noise: float = _f(0.6, "process-noise factor for the neck and head", 0.0, 100.0)
-    arm_noise: float = _f(1.0, "process-noise factor for elbows and wrists", 0.0, 100.0)
-    hand_noise: float = _f(1.5, "process-noise factor for hands, tips and thumbs", 0.0, 100.0)
-    leg_noise: float = _f(0.8, "process-noise factor for knees and ankles", 0.0, 100.0)
-    foot_noise: float = _f(0.8, "process-noise factor for feet", 0.0, 100.0)
+    max_speed: float = _f(8.0, "edge: no joint is shown moving faster than this; a larger step is "
+                          "spread over frames, m/s; 0 off", 0.0, 1000.0)
+    smooth_noise: float = _f(0.1, "edge clean --smooth: noise of a corrected frame the offline "
+                             "smoother assumes, m (1 σ)", 1e-5, 1.0)
+    torso_noise: float = _f(3.2, "edge: process-noise factor for torso joints", 0.0, 100.0)
+    head_noise: float = _f(1.2, "edge: process-noise factor for the neck and head", 0.0, 100.0)
+    arm_noise: float = _f(1.0, "edge: process-noise factor for elbows and wrists", 0.0, 100.0)
+    hand_noise: float = _f(0.75, "edge: process-noise factor for hands, tips and thumbs", 0.0,
+                           100.0)
+    leg_noise: float = _f(0.4, "edge: process-noise factor for knees and ankles", 0.0, 100.0)
+    foot_noise: float = _f(0.4, "edge: process-noise factor for feet", 0.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -136,10 +153,13 @@ class Config:
 
 
 # ``edge tune --preset``: pipeline settings measured by ``edge eval`` (docs/quality.md).
+# responsive: −14 % error at display time, +70 % jitter (still half the Kinect SDK filter's on
+# the simulation, but above it on real recordings); smooth: −40 % jitter, +12 % error.
 PRESETS: dict[str, dict[str, str]] = {
-    "responsive": {"pipeline.process_noise": "30", "pipeline.max_predict": "0.1"},
+    "responsive": {"pipeline.process_noise": "6", "pipeline.noise_tracked": "0.004",
+                   "pipeline.blend": "0.01"},
     "default": {},
-    "smooth": {"pipeline.process_noise": "1.5", "pipeline.noise_tracked": "0.012"},
+    "smooth": {"pipeline.blend": "0.05"},
 }
 
 SECTIONS = {f.name: typing.get_type_hints(Config)[f.name] for f in dataclasses.fields(Config)}
@@ -286,7 +306,9 @@ def save_overrides(path: Path, pairs: dict[str, Any]) -> Config:
     The file keeps only keys that differ from the defaults (plus a header); comments in a
     hand-edited file are not preserved.
     """
-    cfg = with_overrides(load(path) if path.exists() else Config(), pairs)
+    exists = path.exists()
+    cfg = with_overrides(load(path) if exists else Config(), pairs)
     text = "# edge configuration, written by edge. Keys not shown are at their defaults.\n\n"
-    atomic.write_text(path, text + dumps(cfg, only_changed=True))
+    mode = path.stat().st_mode & 0o777 if exists else 0o640  # keep who may read it
+    atomic.write_text(path, text + dumps(cfg, only_changed=True), mode=mode)
     return cfg

@@ -34,7 +34,22 @@ log = logging.getLogger("edge.correct")
 INFO_TOPIC = "edge/info"
 STATUS_TOPIC = "edge/status"
 CONTROL_TOPIC = "edge/control"
+BROKER_TOPIC = "edge/broker"  # the broker's retained counters, carried into edge/status
 OFFLINE = json.dumps({"state": "offline", "online": False})
+
+
+def malformed(out: frame.Frame, max_bodies: int) -> str | None:
+    """Why a corrected frame must not go out (a client's ``frame.parse`` would refuse it), or
+    None: repeated body ids, more than ``max_bodies`` bodies, a coordinate not finite."""
+    ids = [b.id for b in out.bodies]
+    if len(ids) > max_bodies:
+        return f"{len(ids)} bodies > pipeline.max_bodies {max_bodies}"
+    if len(set(ids)) != len(ids):
+        return f"repeated body ids {ids}"
+    for b in out.bodies:
+        if b.xyz is not None and not np.isfinite(b.xyz).all():
+            return f"body {b.id}: a coordinate is not finite"
+    return None
 
 
 @dataclass
@@ -90,6 +105,7 @@ class Daemon:
         self.client.on_message = self._on_message
         self.backoff = mqtt.Backoff()
         self._grid: tuple[float, int] | None = None
+        self.broker: dict[str, Any] = {}  # the newest edge/broker document
 
     # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -102,6 +118,7 @@ class Daemon:
         self.backoff.reset()
         dc = self.cfg.daemon
         client.subscribe([(f"{dc.raw_prefix}/+", 0), (CONTROL_TOPIC, 0)])
+        client.subscribe(BROKER_TOPIC, 0)  # on its own: a broker without it still gets READY
         self._publish_info()
         log.info("connected to %s:%d", self.cfg.mqtt.host, self.cfg.mqtt.port)
 
@@ -122,6 +139,9 @@ class Daemon:
 
     def _on_message(self, _c: paho.Client, _u: Any, msg: paho.MQTTMessage) -> None:
         now = time.monotonic()
+        if msg.topic == BROKER_TOPIC:
+            self._broker_report(msg.payload)
+            return
         if msg.topic == CONTROL_TOPIC:
             self._control(msg.payload)
             return
@@ -141,7 +161,12 @@ class Daemon:
             sensor = Sensor(SensorPipeline(pc, topo))
             self.sensors[name] = sensor
             log.info("new sensor %s (%s)", name, topo.name, extra={"sensor": name})
-        reason = sensor.pipe.push(fr, now)
+        try:
+            reason = sensor.pipe.push(fr, now)
+        except Exception as exc:  # a pipeline bug must not take the daemon (and its stream) down
+            log.exception("pipeline error on a frame from %s", name, extra={"sensor": name})
+            self.drops.add("pipeline_error", name, repr(exc), now)
+            return
         if reason:
             self.drops.add(reason, name, f"seq={fr.seq} t={fr.t}", now)
             return
@@ -151,6 +176,14 @@ class Daemon:
             sensor.unsent = now
         if dc.mirror_raw:
             self.client.publish(f"{dc.corrected_prefix}/{name}/raw", msg.payload, qos=0)
+
+    def _broker_report(self, payload: bytes | bytearray) -> None:
+        """Keep the broker's counters (edge/broker) for edge/status."""
+        try:
+            report = json.loads(payload)
+        except ValueError:
+            return
+        self.broker = report if isinstance(report, dict) else {}
 
     # -- control -------------------------------------------------------------------------
     def _control(self, payload: bytes | bytearray) -> None:
@@ -262,6 +295,7 @@ class Daemon:
             "latency_ms": pct,
             "rate": self.cfg.pipeline.rate,
             "method": self.cfg.pipeline.method,
+            "broker": self.broker,
         }
 
     def _publish_status(self) -> None:
@@ -283,6 +317,10 @@ class Daemon:
             if out is None:
                 if not s.pipe.active and now - s.last_arrival > 60.0:
                     del self.sensors[name]  # a sensor gone for a minute is forgotten
+                continue
+            bad = malformed(out, self.cfg.pipeline.max_bodies)
+            if bad:  # never publish what a client's parser would refuse
+                self.drops.add("bad_output", name, bad, now)
                 continue
             if self.connected:
                 self.client.publish(f"{prefix}/{name}", frame.serialize(out), qos=0)

@@ -18,6 +18,7 @@ import paho.mqtt.client as paho
 
 from edge import config, recording
 from edge.ask import _connect
+from edge.errors import RecordingError
 from edge.recording import Record
 
 _HEADER = re.compile(r"^(SKEL/1) seq=(-?\d+) t=(\S+)")
@@ -28,6 +29,7 @@ def record(cfg: config.Mqtt, path: str, topics: Sequence[str], duration: float |
     """Append every message on ``topics`` to ``path`` until ``stop`` or ``duration``."""
     start = time.monotonic()
     lock = threading.Lock()
+    failed: list[RecordingError] = []
     with recording.appender(path) as writer:
 
         def on_message(_c: paho.Client, _u: Any, msg: paho.MQTTMessage) -> None:
@@ -36,7 +38,13 @@ def record(cfg: config.Mqtt, path: str, topics: Sequence[str], duration: float |
             except UnicodeDecodeError:
                 return  # not SKEL/1 text: nothing a recording can hold
             with lock:
-                writer.write(Record(time.monotonic() - start, msg.topic, text))
+                if failed:
+                    return
+                try:
+                    writer.write(Record(time.monotonic() - start, msg.topic, text))
+                except RecordingError as exc:  # a full disk: stop, and say so
+                    failed.append(exc)
+                    stop.set()
 
         client = _connect(cfg, "record", 5.0)
         client.on_message = on_message
@@ -50,6 +58,8 @@ def record(cfg: config.Mqtt, path: str, topics: Sequence[str], duration: float |
         finally:
             client.loop_stop()
             client.disconnect()
+        if failed:
+            raise failed[0]
         with lock:
             return writer.count
 

@@ -107,12 +107,50 @@ def atomic_writer(path: str | os.PathLike[str]) -> Iterator[Writer]:
         raise
 
 
+class _Lines:
+    """An append-only text file written a whole line at a time, straight to the fd. A write
+    that fails (a full disk) is cut back to the last whole line and raised as RecordingError,
+    so the file never ends in a torn line and what was there before is kept."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.name = str(path)
+        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self.good = os.fstat(self.fd).st_size
+
+    def write(self, text: str) -> int:
+        data = memoryview(text.encode())
+        try:
+            while data:
+                data = data[os.write(self.fd, data):]
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self.fd, self.good)
+            raise RecordingError(f"{self.name}: {exc.strerror or exc}; it keeps the lines "
+                                 "written before") from None
+        self.good += len(text.encode())
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        try:
+            os.fsync(self.fd)
+        except OSError as exc:
+            raise RecordingError(f"{self.name}: {exc.strerror or exc}") from None
+        finally:
+            os.close(self.fd)
+
+
 @contextlib.contextmanager
 def appender(path: str | os.PathLike[str]) -> Iterator[Writer]:
-    """A Writer that appends line by line (live recording) and fsyncs on close."""
-    with open(path, "a", encoding="utf-8") as fh:
-        try:
-            yield Writer(fh)
-        finally:
-            fh.flush()
-            os.fsync(fh.fileno())
+    """A Writer that appends line by line (live recording) and fsyncs on close; a full disk is
+    a RecordingError, with the file cut back to its last whole line."""
+    try:
+        fh = _Lines(path)
+    except OSError as exc:
+        raise RecordingError(f"{path}: {exc.strerror or exc}") from None
+    try:
+        yield Writer(fh)  # type: ignore[arg-type]  # the part of IO[str] a Writer uses
+    finally:
+        fh.close()

@@ -10,9 +10,11 @@ plugin verifies them with ``hashlib``. Roles:
 
 - anonymous (no account): read ``skeleton/corrected/#``, ``edge/info``, ``edge/status``;
 - ``sensor``: that, and publish ``skeleton/raw/<its sensor>``;
-- ``daemon`` (edge's own account): read raw frames and control requests, publish corrected
-  frames, info, status and control replies;
-- ``admin``: what anonymous may, and publish ``edge/control`` and read its replies.
+- ``daemon`` (edge's own account): read raw frames, control requests and the broker's
+  counters (``edge/broker``, ``$SYS/broker/#``), publish corrected frames, info, status and
+  control replies;
+- ``admin``: what anonymous may, read the broker's counters, publish ``edge/control`` and read
+  its replies.
 
 A subscription is allowed only when every topic it could match is readable (``within``), so an
 anonymous ``#`` is refused instead of silently leaking raw frames or control replies.
@@ -37,13 +39,14 @@ ITERATIONS = 20_000  # PBKDF2-SHA512; ~10 ms per check here, once per CONNECT
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
 READ_ALL = ("skeleton/corrected/#", "edge/info", "edge/status")
+BROKER = ("edge/broker", "$SYS/broker/#")  # the broker's own counters and client count
 RULES: dict[str | None, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # role: (may read, may write); "{sensor}" is the account's sensor
     None: (READ_ALL, ()),
     "sensor": (READ_ALL, ("skeleton/raw/{sensor}",)),
-    "daemon": ((*READ_ALL, "skeleton/raw/+", "edge/control"),
+    "daemon": ((*READ_ALL, *BROKER, "skeleton/raw/+", "edge/control"),
                ("skeleton/corrected/#", "edge/info", "edge/status", "edge/control/reply/#")),
-    "admin": ((*READ_ALL, "edge/control/reply/#"), ("edge/control",)),
+    "admin": ((*READ_ALL, *BROKER, "edge/control/reply/#"), ("edge/control",)),
 }
 
 
@@ -184,6 +187,55 @@ def may_publish(user: User | None, topic: str) -> bool:
 def may_subscribe(user: User | None, filt: str) -> bool:
     """May it subscribe to ``filt``: is everything the filter can match readable?"""
     return any(within(filt, r) for r in _rules(user)[0])
+
+
+# -- who may connect -------------------------------------------------------------------------
+ANONYMOUS_REFUSED = "anonymous_refused"  # CONNACK 5, not authorized
+BAD_CREDENTIALS = "auth_failed"  # CONNACK 4, bad user name or password
+_DUMMY: list[str] = []  # a hash to check unknown names against, so they take as long
+
+
+@dataclass(frozen=True)
+class Access:
+    """The broker's view of the users file: ``users`` is None while the file does not exist
+    (then the broker is open: anyone may connect and do anything, as before accounts)."""
+
+    users: dict[str, User] | None
+    allow_anonymous: bool = True
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], allow_anonymous: bool = True) -> Access:
+        """Read ``broker.users_file``; a file that exists but cannot be read is a ConfigError."""
+        p = Path(path)
+        try:
+            return cls(load(p), allow_anonymous)
+        except FileNotFoundError:
+            return cls(None, True)
+        except OSError as exc:
+            raise ConfigError(f"broker.users_file = {str(p)!r}: cannot read it "
+                              f"({exc.strerror or exc})") from None
+
+    @property
+    def open(self) -> bool:
+        return self.users is None
+
+    def check(self, username: str | None, password: str | None) -> tuple[User | None, str | None]:
+        """``(account or None for anonymous, None)`` when the client may connect, else
+        ``(None, ANONYMOUS_REFUSED | BAD_CREDENTIALS)``. Runs PBKDF2 (~10 ms): call it off the
+        event loop. A name given to an open broker is accepted as anonymous."""
+        if self.users is None:
+            return None, None
+        if not username:
+            return None, (None if self.allow_anonymous else ANONYMOUS_REFUSED)
+        user = self.users.get(username)
+        if user is None:
+            if not _DUMMY:
+                _DUMMY.append(hash_password("", salt=bytes(12)))
+            verify(password or "", _DUMMY[0])  # the same work as for a real name
+            return None, BAD_CREDENTIALS
+        if not verify(password or "", user.hash):
+            return None, BAD_CREDENTIALS
+        return user, None
 
 
 def mosquitto_passwords(users: dict[str, User]) -> str:
