@@ -74,7 +74,7 @@ def test_save_overrides_is_atomic_and_keeps_only_changes(tmp_path: Path) -> None
     assert "rate" not in p.read_text()
     assert list(tmp_path.iterdir()) == [p]  # no temporary file left behind
     p.chmod(0o600)
-    config.save_overrides(p, {"pipeline.process_noise": "2"})
+    cfg = config.save_overrides(p, {"pipeline.process_noise": "2"})
     assert p.stat().st_mode & 0o777 == 0o600  # a rewrite keeps who may read the file
     with pytest.raises(ConfigError):
         config.save_overrides(p, {"pipeline.rate": "-3"})
