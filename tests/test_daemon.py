@@ -276,3 +276,53 @@ def test_status_unreachable_names_host_port_and_cause() -> None:
     r = CliRunner().invoke(cli, ["status", "--host", "127.0.0.1", "--port", str(port)])
     assert r.exit_code == 2
     assert f"127.0.0.1:{port}" in r.output and "refused" in r.output.lower()
+
+
+def _jitter(frames: list[tuple[float, bytes]]) -> float:
+    """Mean |second difference| of every joint over consecutive frames, m."""
+    xyz = []
+    for _, payload in frames:
+        f = frame.parse(payload)
+        live = sorted((b for b in f.bodies if b.xyz is not None), key=lambda b: b.id)
+        if len(live) == 1 and live[0].xyz is not None:
+            xyz.append(live[0].xyz)
+    x = np.array(xyz)
+    return float(np.linalg.norm(x[2:] - 2 * x[1:-1] + x[:-2], axis=-1).mean())
+
+
+@pytest.mark.parametrize("broker", ["amqtt"], indirect=True)
+def test_tuning_the_smoothing_changes_jitter_and_survives_a_restart(
+        broker: BrokerProcess, tmp_path: Path, publisher: Callable[..., Publisher],
+        mqtt_client: Callable[..., PahoClient]) -> None:
+    d = start_daemon(broker, tmp_path)
+    try:
+        sub = mqtt_client(broker)
+        sub.subscribe(OUT)
+        publisher(bodies=1, duration=30.0)
+        wait_for(sub, OUT)
+        conn = ["--host", broker.host, "--port", str(broker.port)]
+        runner = CliRunner()
+        r = runner.invoke(cli, ["tune", *conn, "process_noise=40", "noise_tracked=0.002",
+                                "blend=0"])
+        assert r.exit_code == 0, r.output
+        time.sleep(0.5)
+        loose = _jitter(collect(sub, 2.5))
+        r = runner.invoke(cli, ["tune", *conn, "process_noise=0.05", "noise_tracked=0.03",
+                                "blend=0.1"])
+        assert r.exit_code == 0, r.output
+        time.sleep(1.0)  # the change is live within a second
+        tight = _jitter(collect(sub, 2.5))
+        assert tight < 0.7 * loose, (tight, loose)
+        d.stop()
+        d = start_daemon(broker, tmp_path)  # same config file
+        sub.subscribe("edge/info")
+        deadline = time.monotonic() + 15
+        info: dict[str, Any] = {}
+        while time.monotonic() < deadline and info.get("pipeline", {}).get("blend") != 0.1:
+            msg = sub.expect(timeout=15)
+            if msg.topic == "edge/info":
+                info = json.loads(msg.payload)
+        assert info["pipeline"]["process_noise"] == 0.05
+        assert info["pipeline"]["blend"] == 0.1
+    finally:
+        d.stop()
