@@ -115,7 +115,7 @@ def avahi_serves(service_file: Path = AVAHI_SERVICES, avahi_socket: Path = AVAHI
 def _zeroconf() -> Any:
     """The zeroconf module, or None when the ``discovery`` extra is not installed."""
     try:
-        import zeroconf  # noqa: PLC0415 - optional dependency
+        import zeroconf
     except ImportError:
         return None
     return zeroconf
@@ -123,7 +123,7 @@ def _zeroconf() -> Any:
 
 def local_addresses() -> list[str]:
     """This host's IPv4 addresses, loopback last (and only if there is nothing else)."""
-    import ifaddr  # noqa: PLC0415 - comes with zeroconf
+    import ifaddr
 
     found = sorted({str(ip.ip) for a in ifaddr.get_adapters() for ip in a.ips
                     if ip.is_IPv4 and isinstance(ip.ip, str)})
@@ -171,7 +171,7 @@ class Advertiser:
 
     async def _serve(self) -> None:
         """Probe and announce all services at once, then answer until ``close()``."""
-        from zeroconf.asyncio import AsyncZeroconf  # noqa: PLC0415 - optional dependency
+        from zeroconf.asyncio import AsyncZeroconf
 
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
