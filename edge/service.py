@@ -363,7 +363,9 @@ class JournalHandler(logging.Handler):
         try:
             fields = self.fields(record)
             if self.libsystemd:
-                _SD_JOURNAL.send(fields.pop("MESSAGE"), **fields)
+                # python-systemd formats CODE_LINE with %d (235 on Debian): give it the int
+                line = int(fields.pop("CODE_LINE"))
+                _SD_JOURNAL.send(fields.pop("MESSAGE"), CODE_LINE=line, **fields)
                 return
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX,
