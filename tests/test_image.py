@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import stat
 import subprocess
@@ -275,42 +276,71 @@ def calls(s: dict[str, Path]) -> list[str]:
     return s["log"].read_text().splitlines() if s["log"].exists() else []
 
 
+def _passwords(text: str) -> dict[str, str]:
+    return {m[0]: m[1] for m in re.findall(r"user (sensor|admin) +password (\S+)", text)}
+
+
 def test_credentials(scratch: dict[str, Path]) -> None:
+    from edge import users
+
     r = boot_script(scratch, "credentials")
     assert r.returncode == 0, r.stderr
-    users_file = scratch["root"] / "etc/edge/users.toml"
+    users_file = scratch["root"] / "etc/edge/users"
     assert stat.S_IMODE(users_file.stat().st_mode) == 0o640
-    users = tomllib.loads(users_file.read_text())["users"]
-    assert set(users) == {"sensor", "admin"}
-    pw = {name: u["password"] for name, u in users.items()}
-    assert pw["sensor"] != pw["admin"]
-    for p in pw.values():
-        assert len(p) == 19 and p.count("-") == 3
+    accounts = users.load(users_file)  # edge's own format: the broker enforces it
+    assert {(u.name, u.role, u.sensor) for u in accounts.values()} == {
+        ("sensor", "sensor", "kinect"), ("admin", "admin", ""), ("edge-daemon", "daemon", "")}
     creds = (scratch["boot"] / "edge-credentials.txt").read_bytes()
     assert b"\r\n" in creds  # any PC's editor shows the lines
     text = creds.decode()
-    assert f"user sensor   password {pw['sensor']}" in text
-    assert f"user admin    password {pw['admin']}" in text
-    assert "mqtt://edge.local:1883" in text
+    pw = _passwords(text)
+    assert pw["sensor"] != pw["admin"]
+    for p in pw.values():
+        assert len(p) == 19 and p.count("-") == 3
+    assert users.verify(pw["sensor"], accounts["sensor"].hash)
+    assert users.verify(pw["admin"], accounts["admin"].hash)
+    assert "mqtt://edge.local:1883" in text and "skeleton/raw/kinect" in text
+    env = scratch["root"] / "etc/edge/daemon.env"
+    assert stat.S_IMODE(env.stat().st_mode) == 0o640
+    daemon = dict(line.split("=", 1) for line in env.read_text().split())
+    assert daemon["EDGE_USER"] == "edge-daemon"
+    assert users.verify(daemon["EDGE_PASSWORD"], accounts["edge-daemon"].hash)
+    assert "$7$" not in text and daemon["EDGE_PASSWORD"] not in text
+    assert not list((scratch["root"] / "var/lib/edge-image").glob("credentials.pending*"))
     # a second run keeps them
     r = boot_script(scratch, "credentials")
     assert "kept the existing" in r.stdout
-    assert tomllib.loads(users_file.read_text())["users"]["sensor"]["password"] == pw["sensor"]
+    assert users.load(users_file) == accounts
+
+
+def test_credentials_given_on_the_card_are_kept(scratch: dict[str, Path]) -> None:
+    from edge import users
+
+    (scratch["boot"] / "edge-credentials.txt").write_text(
+        "  user sensor   password site-sensor-pw\r\n  user admin    password site-admin-pw\r\n")
+    assert boot_script(scratch, "credentials").returncode == 0
+    accounts = users.load(scratch["root"] / "etc/edge/users")
+    assert users.verify("site-sensor-pw", accounts["sensor"].hash)
+    assert users.verify("site-admin-pw", accounts["admin"].hash)
+    assert _passwords((scratch["boot"] / "edge-credentials.txt").read_text()) == {
+        "sensor": "site-sensor-pw", "admin": "site-admin-pw"}
 
 
 def test_credentials_wait_for_the_boot_partition(scratch: dict[str, Path]) -> None:
-    """No boot partition at first: the passwords are made, the file any PC reads comes later."""
+    """No boot partition at first: the accounts are made, the file any PC reads comes later."""
+    from edge import users
+
     scratch["boot"].rmdir()
     r = boot_script(scratch, "credentials")
     assert r.returncode == 1
     assert "not mounted" in r.stdout
-    users = tomllib.loads((scratch["root"] / "etc/edge/users.toml").read_text())["users"]
+    accounts = users.load(scratch["root"] / "etc/edge/users")
     scratch["boot"].mkdir()
     r = boot_script(scratch, "credentials")
     assert r.returncode == 0, r.stderr
-    text = (scratch["boot"] / "edge-credentials.txt").read_text()
-    assert f"user sensor   password {users['sensor']['password']}" in text
-    assert f"user admin    password {users['admin']['password']}" in text
+    pw = _passwords((scratch["boot"] / "edge-credentials.txt").read_text())
+    assert users.verify(pw["sensor"], accounts["sensor"].hash)
+    assert users.verify(pw["admin"], accounts["admin"].hash)
     (scratch["boot"] / "edge-credentials.txt").unlink()  # the user deleted it, as told
     assert boot_script(scratch, "credentials").returncode == 0
     assert not (scratch["boot"] / "edge-credentials.txt").exists()
