@@ -10,20 +10,31 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from edge import config, frame, topology
 from edge.errors import FrameError
 from edge.pipeline import SensorPipeline
 from edge.recording import Record
+from edge.topology import Topology
+
+
+class SensorFilter(Protocol):
+    """What the runner drives: SensorPipeline's interface (the baselines of edge.eval have it)."""
+
+    def push(self, frame: frame.Frame, arrival: float) -> str | None: ...
+
+    def tick(self, now: float) -> frame.Frame | None: ...
 
 
 @dataclass
 class Sensor:
-    """A sensor's pipeline and its place on the output grid."""
+    """A sensor's filter, its topology and its place on the output grid."""
 
-    pipe: SensorPipeline
+    pipe: SensorFilter
+    topo: Topology
     anchor: float
     k: int = 0
 
@@ -47,9 +58,12 @@ def sensor_of(topic: str, prefix: str) -> str | None:
     return name if sep and head == prefix and name else None
 
 
-def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = None
-        ) -> Iterator[Record]:
-    """Yield corrected records for ``records`` (sorted by time first if they are not)."""
+def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = None,
+        make: Callable[[Topology], SensorFilter] | None = None) -> Iterator[Record]:
+    """Yield corrected records for ``records`` (sorted by time first if they are not).
+
+    ``make(topology)`` builds each sensor's filter: edge's pipeline by default, a baseline in
+    ``edge eval`` — the same grid and the same push/tick order for every method."""
     stats = stats if stats is not None else Stats()
     pc, dc = cfg.pipeline, cfg.daemon
     rate = pc.rate
@@ -85,8 +99,8 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
             continue
         s = sensors.get(name)
         topo = topology.get(fr.topology)
-        if s is None or s.pipe.topo is not topo:
-            s = Sensor(SensorPipeline(pc, topo), rec.t)
+        if s is None or s.topo is not topo:
+            s = Sensor(make(topo) if make else SensorPipeline(pc, topo), topo, rec.t)
             sensors[name] = s
         reason = s.pipe.push(fr, rec.t)
         if reason:

@@ -18,28 +18,18 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from edge import config, frame, topology
-from edge.clean import Stats, sensor_of
-from edge.errors import FrameError
+from edge import clean, config
+from edge.clean import SensorFilter, Stats
 from edge.frame import Body, Frame, I
 from edge.recording import Record
 from edge.topology import Topology
 
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
-
-
-class SensorFilter(Protocol):
-    """What ``run`` needs from a filter: the SensorPipeline interface."""
-
-    def push(self, frame: Frame, arrival: float) -> str | None: ...
-
-    def tick(self, now: float) -> Frame | None: ...
 
 
 # -- Holt double exponential (Kinect SDK) ---------------------------------------------------
@@ -224,65 +214,11 @@ class OneEuro(_Base):
 
 
 # -- the 60 Hz runner ---------------------------------------------------------------------------
-@dataclass
-class _Grid:
-    """One sensor's filter and its output grid ``anchor + k/rate`` (as ``edge.clean.Sensor``)."""
-
-    filt: SensorFilter
-    topo: Topology
-    anchor: float
-    k: int = 0
-
-    def at(self, k: int, rate: float) -> float:
-        return self.anchor + k / rate
-
-
 def run(records: Iterable[Record], cfg: config.Config,
         make: Callable[[Topology], SensorFilter], stats: Stats | None = None
         ) -> Iterator[Record]:
     """``edge.clean.run`` with any sensor filter: the same grid, the same push/tick order."""
-    stats = stats if stats is not None else Stats()
-    pc, dc = cfg.pipeline, cfg.daemon
-    rate = pc.rate
-    sensors: dict[str, _Grid] = {}
-    raw = sorted(records, key=lambda r: r.t)
-
-    def emit_until(limit: float, inclusive: bool) -> Iterator[Record]:
-        for name, s in sorted(sensors.items()):
-            while True:
-                tau = s.at(s.k, rate)
-                if tau > limit or (tau == limit and not inclusive):
-                    break
-                out = s.filt.tick(tau)
-                if out is None:
-                    s.k = max(s.k + 1, math.ceil((limit - s.anchor) * rate - 1e-9))
-                    break
-                s.k += 1
-                stats.frames_out += 1
-                yield Record(tau, f"{dc.corrected_prefix}/{name}",
-                             frame.serialize(out).decode("ascii"))
-
-    for rec in raw:
-        name = sensor_of(rec.topic, dc.raw_prefix)
-        if name is None:
-            continue
-        yield from emit_until(rec.t, inclusive=False)
-        stats.frames_in += 1
-        try:
-            fr = frame.parse(rec.payload, max_bodies=pc.max_bodies)
-        except FrameError as exc:
-            stats.dropped[exc.reason] += 1
-            continue
-        topo = topology.get(fr.topology)
-        grid = sensors.get(name)
-        if grid is None or grid.topo is not topo:
-            grid = _Grid(make(topo), topo, rec.t)
-            sensors[name] = grid
-        reason = grid.filt.push(fr, rec.t)
-        if reason:
-            stats.dropped[reason] += 1
-    end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
-    yield from emit_until(end, inclusive=True)
+    return clean.run(records, cfg, stats, make)
 
 
 def makers(cfg: config.Config) -> dict[str, Callable[[Topology], SensorFilter]]:
