@@ -102,30 +102,27 @@ def publisher(broker: BrokerProcess, mqtt_client: Callable[..., PahoClient]
         p.close()
 
 
-def collect(client: PahoClient, seconds: float, topic: str = OUT
-            ) -> list[tuple[float, bytes]]:
-    """(arrival, payload) of every message on ``topic`` for ``seconds``."""
-    out = []
+def messages(client: PahoClient, seconds: float, topic: str) -> Iterator[tuple[float, bytes]]:
+    """(arrival, payload) of each message on ``topic`` as it comes, for at most ``seconds``."""
     end = time.monotonic() + seconds
     while (left := end - time.monotonic()) > 0:
         try:
             msg = client.expect(timeout=left)
         except queue.Empty:
-            break
+            return
         if msg.topic == topic:
-            out.append((time.monotonic(), msg.payload))
-    return out
+            yield time.monotonic(), bytes(msg.payload)
+
+
+def collect(client: PahoClient, seconds: float, topic: str = OUT
+            ) -> list[tuple[float, bytes]]:
+    """(arrival, payload) of every message on ``topic`` for ``seconds``."""
+    return list(messages(client, seconds, topic))
 
 
 def wait_for(client: PahoClient, topic: str, timeout: float = 15.0) -> bytes:
-    end = time.monotonic() + timeout
-    while (left := end - time.monotonic()) > 0:
-        try:
-            msg = client.expect(timeout=left)
-        except queue.Empty:
-            break
-        if msg.topic == topic:
-            return bytes(msg.payload)
+    for _, payload in messages(client, timeout, topic):
+        return payload
     raise AssertionError(f"nothing on {topic} within {timeout:g} s")
 
 
