@@ -17,7 +17,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from edge import mqtt
+from edge import mqtt, wire
 
 log = logging.getLogger("edge.run")
 
@@ -48,9 +48,7 @@ def edge_argv(config_path: str | None, *args: str) -> list[str]:
     return head + list(args)
 
 
-# MQTT 3.1.1 CONNECT (clean session, keep-alive 10 s, client id "edge-probe") and DISCONNECT
-_CONNECT = bytes([0x10, 22, 0, 4]) + b"MQTT" + bytes([4, 2, 0, 10, 0, 10]) + b"edge-probe"
-_DISCONNECT = bytes([0xE0, 0])
+_CONNECT = wire.connect(b"edge-probe", keepalive=10)
 
 
 def wait_port(host: str, port: int, timeout: float) -> bool:
@@ -63,7 +61,7 @@ def wait_port(host: str, port: int, timeout: float) -> bool:
             with socket.create_connection((host, port), timeout=0.5) as s:
                 s.sendall(_CONNECT)
                 if s.recv(4)[:1] == b"\x20":  # CONNACK
-                    s.sendall(_DISCONNECT)
+                    s.sendall(wire.DISCONNECT)
                     return True
         except OSError:
             pass

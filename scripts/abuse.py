@@ -27,24 +27,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from edge import wire
+
 TIMEOUT = 2.0  # s: every socket operation here
 
 
-def varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        n, digit = divmod(n, 128)
-        out.append(digit | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def mstr(b: bytes) -> bytes:
-    return struct.pack("!H", len(b)) + b
-
-
-def packet(kind: int, body: bytes) -> bytes:
-    return bytes([kind]) + varint(len(body)) + body
+varint, mstr, packet = wire.varint, wire.mstr, wire.packet
 
 
 def connect(client_id: bytes = b"abuse", *, name: bytes = b"MQTT", level: int = 4,

@@ -33,27 +33,17 @@ from pathlib import Path
 
 from amqtt.broker import Broker as AmqttBroker
 
-from edge import broker, config
+from edge import broker, config, wire
 
 HOST = "127.0.0.1"
 TICK = os.sysconf("SC_CLK_TCK")
 
 
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        n, digit = divmod(n, 128)
-        out.append(digit | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def _packet(kind: int, body: bytes) -> bytes:
-    return bytes([kind]) + _varint(len(body)) + body
+_packet = wire.packet
 
 
 def _str(s: str) -> bytes:
-    return struct.pack("!H", len(s)) + s.encode()
+    return wire.mstr(s.encode())
 
 
 def _connect(port: int, client_id: str, subscribe: str | None = None) -> socket.socket:

@@ -55,6 +55,8 @@ import paho.mqtt.client as mqtt
 import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
+from edge import wire
+
 HOST = "127.0.0.1"
 START_TIMEOUT = 15.0  # s for a broker to answer CONNECT after it was started
 STOP_TIMEOUT = 5.0  # s after SIGTERM before SIGKILL
@@ -79,39 +81,25 @@ def free_port() -> int:
 
 # ---- raw MQTT 3.1.1 ---------------------------------------------------------------------------
 
-def remaining_length(n: int) -> bytes:
-    """MQTT's variable-length integer: 7 bits a byte, least significant first."""
-    out = bytearray()
-    while True:
-        n, digit = divmod(n, 128)
-        out.append(digit | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def _str(s: bytes) -> bytes:
-    return struct.pack("!H", len(s)) + s
+remaining_length = wire.varint  # MQTT's variable-length integer
+_str = wire.mstr
 
 
 def connect_packet(client_id: str = "", keepalive: int = 60) -> bytes:
     """CONNECT, clean session, MQTT 3.1.1."""
-    body = _str(b"MQTT") + bytes([4, 0x02]) + struct.pack("!H", keepalive) + _str(
-        client_id.encode())
-    return b"\x10" + remaining_length(len(body)) + body
+    return wire.connect(client_id.encode(), keepalive)
 
 
 def subscribe_packet(topic: str, packet_id: int = 1, qos: int = 0) -> bytes:
-    body = struct.pack("!H", packet_id) + _str(topic.encode()) + bytes([qos])
-    return b"\x82" + remaining_length(len(body)) + body
+    return wire.packet(0x82, struct.pack("!H", packet_id) + _str(topic.encode()) + bytes([qos]))
 
 
 def publish_packet(topic: str, payload: bytes, retain: bool = False) -> bytes:
     """QoS 0 PUBLISH; its size as both brokers count it is 1 + 2 + len(topic) + len(payload)."""
-    body = _str(topic.encode()) + payload
-    return bytes([0x30 | int(retain)]) + remaining_length(len(body)) + body
+    return wire.packet(0x30 | int(retain), _str(topic.encode()) + payload)
 
 
-DISCONNECT = b"\xe0\x00"
+DISCONNECT = wire.DISCONNECT
 CONNACK_OK = b"\x20\x02\x00\x00"
 
 
