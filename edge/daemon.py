@@ -25,11 +25,12 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import FORMAT, __version__, config, frame, mqtt, service, topology
+from edge import FORMAT, __version__, config, mqtt, service
+from edge.core import frame, topology
+from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
-from edge.pipeline import SensorPipeline
 
-log = logging.getLogger("edge.correct")
+log = logging.getLogger("edge.core.correct")
 
 INFO_TOPIC = "edge/info"
 STATUS_TOPIC = "edge/status"

@@ -16,9 +16,9 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from edge import frame, topology
+from edge.core import frame, topology
+from edge.core.recording import Record
 from edge.errors import RecordingError
-from edge.recording import Record
 
 
 def _record(seq: int, t: float, bodies: tuple[frame.Body, ...], topic: str, delay: float

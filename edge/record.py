@@ -16,10 +16,11 @@ from typing import Any
 
 import paho.mqtt.client as paho
 
-from edge import config, recording
+from edge import config
 from edge.ask import _connect
+from edge.core import recording
+from edge.core.recording import Record
 from edge.errors import RecordingError
-from edge.recording import Record
 
 _HEADER = re.compile(r"^(SKEL/1) seq=(-?\d+) t=(\S+)")
 

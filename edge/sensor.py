@@ -17,7 +17,8 @@ import numpy as np
 import numpy.typing as npt
 import paho.mqtt.client as paho
 
-from edge import frame, importers
+from edge import importers
+from edge.core import frame
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,8 @@ from typing import Any
 import click
 import paho.mqtt.client as paho
 
-from edge import config, frame, mqtt
+from edge import config, mqtt
+from edge.core import frame
 from edge.errors import FrameError
 
 

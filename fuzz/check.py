@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge import frame
+from edge.core import frame
 from edge.errors import FrameError
 
 

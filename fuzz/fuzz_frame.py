@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 with atheris.instrument_imports():
     from check import check  # the property; edge.frame is instrumented through it
 
-    from edge import frame  # noqa: F401 - instrumented for coverage
+    from edge.core import frame  # noqa: F401 - instrumented for coverage
 
 
 def test_one_input(data: bytes) -> None:

@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from edge import config, frame, importers, topology
-from edge.pipeline import SensorPipeline
+from edge import config, importers
+from edge.core import frame, topology
+from edge.core.pipeline import SensorPipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,7 +90,7 @@ def main() -> None:
     z = rng.normal(size=(topo.n_joints, 3))
     r2 = np.full(topo.n_joints, 1e-4)
     joints = [JointFilter(z[j], 1e-4) for j in range(topo.n_joints)]
-    from edge import smooth
+    from edge.core import smooth
 
     bank = smooth.KalmanBank(1, topo.n_joints)
     rows = slice(0, 1)  # as the pipeline addresses one body's slot

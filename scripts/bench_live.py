@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import config, frame, mqtt, sensor, supervise
+from edge import config, mqtt, sensor, supervise
+from edge.core import frame
 
 HZ = os.sysconf("SC_CLK_TCK")
 SEQ = re.compile(rb"seq=(\d+)")

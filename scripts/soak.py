@@ -39,7 +39,8 @@ import numpy as np
 import paho.mqtt.client as paho
 from paho.mqtt.enums import CallbackAPIVersion
 
-from edge import frame, sensor, users
+from edge import sensor, users
+from edge.core import frame
 
 HOST = "127.0.0.1"
 HZ = os.sysconf("SC_CLK_TCK")

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from click.testing import CliRunner
 
-from edge import frame
 from edge.cli import cli
+from edge.core import frame
 
 DATA = Path(__file__).parent / "data"
 GOLDEN = DATA / "Ges01_wavehand.corrected.jsonl"

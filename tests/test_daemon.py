@@ -21,8 +21,9 @@ import pytest
 from click.testing import CliRunner
 from conftest import BrokerProcess, PahoClient
 
-from edge import frame, sensor
+from edge import sensor
 from edge.cli import cli
+from edge.core import frame
 
 RAW = "skeleton/raw/k1"
 OUT = "skeleton/corrected/k1"

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from edge import clean, config, frame, topology
+from edge import config
 from edge.cli import cli
+from edge.core import clean, frame, topology
+from edge.core.pipeline import SensorPipeline
 from edge.eval import baselines, bvh, metrics, report, simulate
-from edge.pipeline import SensorPipeline
 
 EXCERPT = Path(__file__).parents[1] / "edge" / "data" / "cmu_01_01_8s.bvh.gz"
 SHARED = report.shared_data()
@@ -252,7 +253,7 @@ def test_eval_command_quick_without_shared_data(tmp_path: Path,
 
 
 def test_learn_lengths_takes_a_median_then_a_slow_clipped_average() -> None:
-    from edge import correct
+    from edge.core import correct
 
     W = 5
     L, n = np.zeros((1, 2)), np.zeros((1, 2))

@@ -38,8 +38,9 @@ from conftest import BACKENDS, HOST, BrokerProcess
 from paho.mqtt.enums import CallbackAPIVersion
 from test_daemon import start_daemon
 
-from edge import atomic, config, frame, recording, sensor
+from edge import atomic, config, sensor
 from edge.cli import cli
+from edge.core import frame, recording
 from edge.errors import FrameError, RecordingError
 
 GAP = 0.25  # s: frames closer than this are back to back (60 Hz: 0.017 s)
@@ -364,7 +365,8 @@ def _rss_mb(b: BrokerProcess) -> float:
 WRITER = textwrap.dedent("""
     import sys
     from pathlib import Path
-    from edge import atomic, config, recording
+    from edge import atomic, config
+    from edge.core import recording
     kind, path = sys.argv[1], Path(sys.argv[2])
     i = 0
     while True:  # until killed

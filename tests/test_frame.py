@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edge import frame, topology
+from edge.core import frame, topology
 from edge.errors import FrameError
 
 J = topology.get().n_joints

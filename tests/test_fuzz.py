@@ -26,9 +26,10 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 from test_daemon import start_daemon
 from test_faults import Sensor, Watch, _rss_mb
 
-from edge import config, daemon, frame, topology
+from edge import config, daemon
+from edge.core import frame, topology
+from edge.core.pipeline import SensorPipeline
 from edge.errors import FrameError
-from edge.pipeline import SensorPipeline
 
 ROOT = Path(__file__).resolve().parent.parent
 CORPUS = ROOT / "fuzz" / "corpus" / "frame"

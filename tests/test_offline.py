@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from edge import clean, config, frame, offline, smooth
+from edge import config
 from edge.cli import cli
+from edge.core import clean, frame, offline, smooth
 from edge.eval import metrics, report, simulate
 
 DATA = Path(__file__).parent / "data"

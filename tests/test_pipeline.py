@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge import clean, config, correct, frame, importers, topology
-from edge.pipeline import SensorPipeline
+from edge import config, importers
+from edge.core import clean, correct, frame, topology
+from edge.core.pipeline import SensorPipeline
 
 DATA = Path(__file__).parent / "data"
 TOPO = topology.get()

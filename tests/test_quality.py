@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge import config, frame
+from edge import config
+from edge.core import frame
 from edge.eval import metrics, report, simulate
 
 EXCERPT = Path(__file__).parents[1] / "edge" / "data" / "cmu_01_01_8s.bvh.gz"
@@ -86,7 +87,7 @@ def test_real_recordings_shared() -> None:
 
 def test_one_body_fast_paths_match_the_general_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """``_measure_one``/``_pose_one`` are the per-frame budget's fast paths: same output."""
-    from edge import clean, pipeline
+    from edge.core import clean, pipeline
 
     spec = report.ClipSpec(EXCERPT, 34, simulate.Scene(azimuth=-60.0), 0.0, 5.0)
     recs = report.simulate_clip(spec).records
@@ -106,7 +107,7 @@ def _body(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_body_axes_one_body_and_batch_agree() -> None:
-    from edge import correct, topology
+    from edge.core import correct, topology
 
     topo = topology.get()
     tb = correct.tables(topo)
@@ -134,7 +135,7 @@ def test_body_axes_one_body_and_batch_agree() -> None:
 
 
 def test_swing_is_the_smallest_rotation() -> None:
-    from edge import correct
+    from edge.core import correct
 
     rng = np.random.default_rng(4)
     a, b, v = (rng.normal(size=(1, 24, 3)) for _ in range(3))
@@ -148,7 +149,7 @@ def test_swing_is_the_smallest_rotation() -> None:
 
 
 def test_hidden_chain_hangs_off_its_seen_ancestor_and_seen_joints_stay() -> None:
-    from edge import correct, topology
+    from edge.core import correct, topology
 
     topo = topology.get()
     tb = correct.tables(topo)
@@ -167,7 +168,7 @@ def test_hidden_chain_hangs_off_its_seen_ancestor_and_seen_joints_stay() -> None
 
 
 def test_hold_lengths_keeps_every_bone_in_range() -> None:
-    from edge import correct, topology
+    from edge.core import correct, topology
 
     topo = topology.get()
     tb = correct.tables(topo)

@@ -12,8 +12,8 @@ from click.testing import CliRunner
 from conftest import BrokerProcess, PahoClient
 from test_daemon import OUT, RAW, Publisher, start_daemon, wait_for
 
-from edge import frame, recording
 from edge.cli import cli
+from edge.core import frame, recording
 
 
 def _poses(records: list[recording.Record]) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge import smooth
+from edge.core import smooth
 
 
 def reference_filter(zs: np.ndarray, dts: np.ndarray, r2: np.ndarray, q: float

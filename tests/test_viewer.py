@@ -3,7 +3,7 @@
 The browser tests drive Debian's Chromium (``/usr/bin/chromium``) with Playwright for Python
 (never ``playwright install``) and skip cleanly when either is missing. The appliance under test
 is a real amqtt broker (TCP + WebSockets) and ``edge.http`` on free loopback ports, fed by a
-publisher thread: retained ``edge/info`` and SKEL/1 frames from ``edge.frame.serialize``, 60 Hz
+publisher thread: retained ``edge/info`` and SKEL/1 frames from ``edge.core.frame.serialize``, 60 Hz
 for sensor ``kinect`` (two bodies and a lost one, raw mirror at 30 Hz) and 30 Hz for ``k1``
 (``topo=kinect_v1``, one body). A second test runs against ``edge demo`` when it exists.
 """
@@ -34,9 +34,10 @@ import pytest
 from amqtt.broker import Broker
 from paho.mqtt.enums import CallbackAPIVersion
 
-from edge import config, frame, topology
+from edge import config
 from edge import http as web
 from edge.cli import cli
+from edge.core import frame, topology
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = os.environ.get("EDGE_CHROMIUM", "/usr/bin/chromium")

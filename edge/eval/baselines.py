@@ -9,7 +9,7 @@
 
 Each is a *sensor filter* with ``push(frame, arrival)`` and ``tick(now) -> Frame | None`` like
 ``SensorPipeline``; ``run`` drives any of them (or ``SensorPipeline``) exactly as
-``edge.clean.run`` drives the pipeline. The pure update functions work on one body's
+``edge.core.clean.run`` drives the pipeline. The pure update functions work on one body's
 ``(J,3)`` arrays, vectorised over joints.
 """
 
@@ -22,11 +22,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from edge import clean, config
-from edge.clean import SensorFilter, Stats
-from edge.frame import Body, Frame, I
-from edge.recording import Record
-from edge.topology import Topology
+from edge import config
+from edge.core import clean
+from edge.core.clean import SensorFilter, Stats
+from edge.core.frame import Body, Frame, I
+from edge.core.recording import Record
+from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
@@ -217,7 +218,7 @@ class OneEuro(_Base):
 def run(records: Iterable[Record], cfg: config.Config,
         make: Callable[[Topology], SensorFilter], stats: Stats | None = None
         ) -> Iterator[Record]:
-    """``edge.clean.run`` with any sensor filter: the same grid, the same push/tick order."""
+    """``edge.core.clean.run`` with any sensor filter: the same grid, the same push/tick order."""
     return clean.run(records, cfg, stats, make)
 
 

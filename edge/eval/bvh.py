@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from edge import topology
+from edge.core import topology
 from edge.errors import EdgeError
 
 Array = npt.NDArray[np.float64]

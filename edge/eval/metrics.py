@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from edge import frame, topology
+from edge.core import frame, topology
+from edge.core.frame import I, N, T
+from edge.core.recording import Record
 from edge.errors import FrameError
 from edge.eval.simulate import Truth
-from edge.frame import I, N, T
-from edge.recording import Record
 
 Array = npt.NDArray[np.float64]
 

@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from edge import frame, topology
+from edge.core import frame, topology
+from edge.core.frame import E, F, I, N, T
 from edge.eval import metrics
 from edge.eval.report import METHODS, Clip, Evaluation
-from edge.frame import E, F, I, N, T
 
 Array = npt.NDArray[np.float64]
 

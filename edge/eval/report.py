@@ -4,7 +4,7 @@ A *clip* is one mocap take seen by the simulated Kinect from one viewpoint with 
 tuning set is CMU 01_01 from three viewpoints; the held-out set is CMU 131_01 (another subject,
 another skeleton file) from three other viewpoints with other seeds; ``--bvh`` adds any other
 files. Every method runs on the same raw records and ticks on the same 60 Hz grid
-(``edge.clean.run`` or ``baselines.run``). Real Kinect v2 recordings, which have no truth, get
+(``edge.core.clean.run`` or ``baselines.run``). Real Kinect v2 recordings, which have no truth, get
 the truth-free metrics. Everything is deterministic: seeds are fixed, clocks are the records'.
 """
 
@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from edge import clean, config, frame, importers, offline, topology
+from edge import config, importers
+from edge.core import clean, frame, offline, topology
+from edge.core.pipeline import SensorPipeline
+from edge.core.recording import Record
 from edge.eval import baselines, bvh, metrics, simulate
-from edge.pipeline import SensorPipeline
-from edge.recording import Record
 
 Array = npt.NDArray[np.float64]
 

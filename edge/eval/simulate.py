@@ -36,9 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from edge import frame, topology
-from edge.frame import I, N, T
-from edge.recording import Record
+from edge.core import frame, topology
+from edge.core.frame import I, N, T
+from edge.core.recording import Record
 
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]

@@ -3,7 +3,7 @@
 
     python examples/python/subscribe.py --host edge.local --port 1883
 
-Needs paho-mqtt 2.x and the edge package (for ``edge.frame.parse``): ``pip install paho-mqtt``
+Needs paho-mqtt 2.x and the edge package (for ``edge.core.frame.parse``): ``pip install paho-mqtt``
 plus this repository (``pip install -e .``) or the edge wheel. The corrected topic comes from the
 appliance's retained ``edge/info``; without one (within 3 s) it falls back to
 ``skeleton/corrected/+``. One line per sensor per ``--interval``::
@@ -27,7 +27,7 @@ from typing import Any
 import paho.mqtt.client as mqtt
 from paho.mqtt.enums import CallbackAPIVersion
 
-from edge import frame
+from edge.core import frame
 from edge.errors import FrameError
 
 INFO_TOPIC = "edge/info"

@@ -127,14 +127,14 @@ def get(name: str = "kinect_v2") -> Topology:
     """Load a bundled topology by name (cached)."""
     if name not in names():
         raise EdgeError(f"unknown topology {name!r}; known: {', '.join(names())}")
-    text = resources.files("edge.topologies").joinpath(f"{name}.toml").read_text()
+    text = resources.files("edge.core.topologies").joinpath(f"{name}.toml").read_text()
     table = tomllib.loads(text)
     return build(table["name"], [tuple(r) for r in table["joints"]], table["frame"])
 
 
 def names() -> list[str]:
     """Names of the bundled topologies."""
-    files = resources.files("edge.topologies").iterdir()
+    files = resources.files("edge.core.topologies").iterdir()
     return sorted(f.name.removesuffix(".toml") for f in files if f.name.endswith(".toml"))
 
 

@@ -1,7 +1,7 @@
 """Correct a body's proportions and estimate its hidden joints (the paper's stage 1, and edge's).
 
 Pure functions over a batch of K bodies of one topology: ``xyz (K,J,3)`` metres, ``state (K,J)``
-codes from ``edge.frame``. Bones are vectors ``D (K,B,3)`` from parent to child; positions are
+codes from ``edge.core.frame``. Bones are vectors ``D (K,B,3)`` from parent to child; positions are
 rebuilt root to leaves with ``X = X_root + path @ D``, so a scaled bone carries its subtree.
 
 * The paper (§3.2–3.3): ``average_fit`` and ``paper_positions``, joint by joint from the root.
@@ -22,8 +22,8 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
-from edge.frame import T
-from edge.topology import Topology
+from edge.core.frame import T
+from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]

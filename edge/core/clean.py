@@ -14,11 +14,12 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from edge import config, frame, topology
+from edge import config
+from edge.core import frame, topology
+from edge.core.pipeline import SensorPipeline
+from edge.core.recording import Record
+from edge.core.topology import Topology
 from edge.errors import FrameError
-from edge.pipeline import SensorPipeline
-from edge.recording import Record
-from edge.topology import Topology
 
 
 class SensorFilter(Protocol):

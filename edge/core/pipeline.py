@@ -29,9 +29,10 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from edge import config, correct, smooth
-from edge.frame import MAX_BODIES, Body, E, F, Frame, I, N, T
-from edge.topology import Topology
+from edge import config
+from edge.core import correct, smooth
+from edge.core.frame import MAX_BODIES, Body, E, F, Frame, I, N, T
+from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]

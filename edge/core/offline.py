@@ -6,11 +6,11 @@ lags. A recording can look both ways: ``smooth_records`` runs a Rauch–Tung–S
 frames, per joint, on the same constant-velocity model and per-group process noise as the live
 filter, then holds every bone at the length learned by the end of the track.
 
-Input is the corrected output of ``edge.clean.run`` (topics ``<corrected_prefix>/<sensor>``); raw
-records (``<raw_prefix>/<sensor>``) are first run through it. The output keeps every record's time,
-topic, header (``seq``, ``t``, ``src``) and joint states, and replaces only the positions: it is
-well-formed SKEL/1 on the same 60 Hz grid. A track is a run of frames in which a body is present,
-split where it is lost or the grid has a gap.
+Input is the corrected output of ``edge.core.clean.run`` (topics ``<corrected_prefix>/<sensor>``);
+raw records (``<raw_prefix>/<sensor>``) are first run through it. The output keeps every record's
+time, topic, header (``seq``, ``t``, ``src``) and joint states, and replaces only the positions: it
+is well-formed SKEL/1 on the same 60 Hz grid. A track is a run of frames in which a body is
+present, split where it is lost or the grid has a gap.
 """
 
 from __future__ import annotations
@@ -20,11 +20,12 @@ import dataclasses
 import numpy as np
 import numpy.typing as npt
 
-from edge import clean, config, correct, frame, smooth, topology
+from edge import config
+from edge.core import clean, correct, frame, smooth, topology
+from edge.core.frame import E, F, I, N, T
+from edge.core.recording import Record
+from edge.core.topology import Topology
 from edge.errors import FrameError
-from edge.frame import E, F, I, N, T
-from edge.recording import Record
-from edge.topology import Topology
 
 Array = npt.NDArray[np.float64]
 

@@ -20,7 +20,7 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
-from edge import topology
+from edge.core import topology
 from edge.errors import FrameError
 
 MAGIC = "SKEL/1"

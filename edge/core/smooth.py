@@ -10,7 +10,7 @@ Motion model over a step dt with white acceleration of density q (m²/s³):
 The procedural form ``predict``/``innovation``/``update`` is the reference; ``KalmanBank`` is a
 thin class over it (a test checks both agree, and that both agree with a per-joint 6-state
 filter written with plain matrices). ``rts`` is the Rauch–Tung–Striebel backward step for the
-offline smoother (``edge.offline``).
+offline smoother (``edge.core.offline``).
 """
 
 from __future__ import annotations
