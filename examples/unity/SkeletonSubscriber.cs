@@ -23,7 +23,7 @@ using uPLibrary.Networking.M2Mqtt.Messages;
 
 public class SkeletonSubscriber : MonoBehaviour
 {
-    // The kinect_v2 joints in wire order (edge/topologies/kinect_v2.toml; also in edge/info).
+    // The kinect_v2 joints in wire order (edge/core/topologies/kinect_v2.toml; also in edge/info).
     public static readonly string[] JointNames = {
         "SpineBase", "SpineMid", "Neck", "Head",
         "ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft",
