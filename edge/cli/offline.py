@@ -110,9 +110,14 @@ def import_ntu(src: str, dst: str, sensor: str, delay: float) -> None:
               help="Shared data (mocap, real recordings); default $EDGE_SHARED_DATA or "
                    "../shared/data beside the repository.")
 @click.option("--no-plots", is_flag=True, help="Only the tables.")
+@click.option("--no-family", is_flag=True, help="Skip the simulator family.")
+@click.option("--write-scenes", "scenes_dir", type=click.Path(file_okay=False), default=None,
+              help="Only write the simulated scenes (family and multi-sensor) into this "
+                   "directory: scene.jsonl, truth.npz, scene.json each.")
 @click.pass_context
 def eval_(ctx: click.Context, bvh_files: tuple[str, ...], out_dir: str, quick: bool,
-          data_dir: str | None, no_plots: bool) -> None:
+          data_dir: str | None, no_plots: bool, no_family: bool, scenes_dir: str | None
+          ) -> None:
     """Measure edge against the baselines on simulated Kinect data and real recordings."""
     from pathlib import Path
 
@@ -120,13 +125,22 @@ def eval_(ctx: click.Context, bvh_files: tuple[str, ...], out_dir: str, quick: b
 
     cfg = load_config(ctx)
     data = Path(data_dir) if data_dir else report.shared_data()
+    if scenes_dir is not None:
+        from edge.eval import scenes
+
+        try:
+            written = scenes.write_all(Path(scenes_dir), quick=quick, data=data)
+        except (EdgeError, OSError) as exc:
+            raise click.ClickException(str(exc)) from None
+        click.echo(f"wrote {len(written)} scenes under {scenes_dir}")
+        return
     if data is None:
         click.echo("no shared data found: only --bvh files and the bundled recordings",
                    err=True)
     try:
         ev = report.run_report(Path(out_dir), [Path(p) for p in bvh_files], quick=quick,
                                cfg=cfg, data=data, log=lambda s: click.echo(s, err=True),
-                               plots=not no_plots)
+                               plots=not no_plots, family=not no_family)
     except (EdgeError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     if not ev.sets and not ev.real:

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +27,9 @@ from edge.core import clean, frame, offline, topology
 from edge.core.pipeline import SensorPipeline
 from edge.core.recording import Record
 from edge.eval import baselines, bvh, metrics, simulate
+
+if TYPE_CHECKING:
+    from edge.eval import suite
 
 Array = npt.NDArray[np.float64]
 
@@ -158,6 +162,7 @@ class Evaluation:
     outputs: dict[str, list[Record]] = dataclasses.field(default_factory=dict)
     example: Clip | None = None
     cost: dict[str, float] = dataclasses.field(default_factory=dict)
+    family: suite.Result | None = None
 
 
 def _quiet(_message: str) -> None:
@@ -267,6 +272,10 @@ def render(ev: Evaluation) -> str:
     if ev.real:
         parts.append(f"### Real Kinect v2 recordings, no truth ({len(ev.real_names)}: "
                      f"{', '.join(ev.real_names)})\n\n" + table(ev.real, FREE_COLUMNS))
+    if ev.family is not None and ev.family.rows:
+        from edge.eval import suite
+
+        parts.append("### The simulator family\n\n" + suite.render(ev.family))
     if ev.cost:
         parts.append(f"Per-frame cost, one body, 25 joints: push {ev.cost['push_us']:.0f} µs, "
                      f"tick {ev.cost['tick_us']:.0f} µs (CPU time, best of 3).")
@@ -276,8 +285,9 @@ def render(ev: Evaluation) -> str:
 def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
                cfg: config.Config | None = None, data: Path | None = None,
                log: Callable[[str], None] = _quiet, plots: bool = True,
-               real: bool = True) -> Evaluation:
-    """Evaluate, write ``report.md`` and the PNGs into ``out``, and return the results."""
+               real: bool = True, family: bool = True) -> Evaluation:
+    """Evaluate, write ``report.md`` and the PNGs into ``out``, and return the results.
+    ``family``: also score every method over the simulator family (``edge.eval.suite``)."""
     cfg = cfg or config.Config()
     data = data or shared_data()
     specs = default_specs(quick, data)
@@ -290,6 +300,11 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
         if recordings:
             log(f"  real recordings: {len(recordings)}")
             evaluate_real(ev, recordings, cfg)
+    if family:
+        from edge.eval import family as fam
+        from edge.eval import suite
+
+        ev.family = suite.evaluate(fam.family(quick, data), cfg, log=log)
     if ev.example is not None:
         ev.cost = measure_cost(ev.example, cfg)
     out.mkdir(parents=True, exist_ok=True)

@@ -165,7 +165,7 @@ def to_camera(world: Array, dt: float, scene: Scene) -> Array:
     return out
 
 
-def _capsule_occlusion(xyz: Array) -> npt.NDArray[np.bool_]:
+def capsule_occlusion(xyz: Array) -> npt.NDArray[np.bool_]:
     """(C,J) True where a joint's image lies inside a capsule that is in front of it."""
     topo = topology.get("kinect_v2")
     ix = topo.index
@@ -198,7 +198,7 @@ def _capsule_occlusion(xyz: Array) -> npt.NDArray[np.bool_]:
     return hidden
 
 
-def _drift(rng: np.random.Generator, n: int, shape: tuple[int, ...], dt: float, tau: float,
+def drift(rng: np.random.Generator, n: int, shape: tuple[int, ...], dt: float, tau: float,
            smooth: float = 0.3) -> Array:
     """(n, *shape) slowly drifting offsets every ``dt`` s, about unit variance: an
     Ornstein–Uhlenbeck process (time constant ``tau``) seen through a first-order low-pass
@@ -215,7 +215,7 @@ def _drift(rng: np.random.Generator, n: int, shape: tuple[int, ...], dt: float, 
     return out / math.sqrt(tau / (tau + smooth))  # the low-pass took this much variance
 
 
-def _spells(occluded: npt.NDArray[np.bool_], limit: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+def spells(occluded: npt.NDArray[np.bool_], limit: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
     """(C,J) True from the ``limit``-th frame of each occluded run onwards (run length > limit)."""
     C, _ = occluded.shape
     out = np.zeros_like(occluded)
@@ -258,11 +258,11 @@ def simulate(world: Array, dt: float, seed: int, scene: Scene | None = None,
     flick = rng.random((C, J)) < np.array(kin.flicker_p)[group][None]
     amp = rng.standard_normal((C, J)) * np.array(kin.flicker)[group][None] * scale / sigma[None]
     noise += (flick * amp)[..., None] * ray  # depth flicker along the viewing ray
-    bias = _drift(rng, C, (J, 3), 1.0 / kin.capture_rate, kin.bias_tau) * bias_sigma[None, :, None]
+    bias = drift(rng, C, (J, 3), 1.0 / kin.capture_rate, kin.bias_tau) * bias_sigma[None, :, None]
 
-    occluded = _capsule_occlusion(xyz)
+    occluded = capsule_occlusion(xyz)
     limit = np.round(kin.spell * kin.capture_rate * rng.uniform(0.5, 1.5, (C, J))).astype(np.intp)
-    lost = _spells(occluded, limit)
+    lost = spells(occluded, limit)
     state = np.where(occluded, I, T).astype(np.int8)
     state[lost] = N
 
