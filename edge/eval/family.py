@@ -113,6 +113,7 @@ class Model:
     inferred_pull: float = 0.08  # inferred depth pulled towards the camera, up to (per spell)
     inferred_shrink: float = 0.3  # inferred joint moved towards its parent, up to this fraction
     garbage: float = 0.12  # spread of a not-tracked joint around its tracked ancestor
+    mirror_behind: bool = False  # facing away (> 110°): left and right exchanged, whole body
     capture_rate: float = 30.0
     send_rate: float = 20.0
     drop_p: float = 0.0  # captures lost at random
@@ -195,10 +196,13 @@ class Scene:
     sensor_t: Array
 
 
-def observe(xyz: Array, model: Model, rng: np.random.Generator) -> Observation:
+def observe(xyz: Array, model: Model, rng: np.random.Generator,
+            hidden_by_others: Mask | None = None) -> Observation:
     """The sensor effects on one body's true positions ``xyz`` (C, 25, 3) at the captures, in
     camera space, in this order: scale drift, bias, noise, occlusion (inferred, then not
-    tracked), outliers (jumps, snaps, swaps)."""
+    tracked; ``hidden_by_others`` (C, 25) adds joints hidden behind other people), outliers
+    (jumps, snaps, swaps) and, with ``model.mirror_behind``, the whole body mirrored while it
+    faces away from the sensor."""
     C, J = xyz.shape[:2]
     dt = 1.0 / model.capture_rate
     unit = effects.rays(xyz)
@@ -221,6 +225,8 @@ def observe(xyz: Array, model: Model, rng: np.random.Generator) -> Observation:
 
     occluded = single.capsule_occlusion(xyz) if model.occlusion else np.zeros((C, J), bool)
     out = ~effects.in_view(xyz) if model.fov else np.zeros((C, J), bool)
+    if hidden_by_others is not None:
+        occluded = occluded | hidden_by_others
     hidden = occluded | out
     limit = effects.per_spell(hidden, model.spell * model.capture_rate
                               * rng.uniform(0.5, 1.5, (C, J)))
@@ -248,7 +254,28 @@ def observe(xyz: Array, model: Model, rng: np.random.Generator) -> Observation:
 
     flags = {"occluded": occluded, "out_of_view": out, "inferred": inferred, "not_tracked": lost}
     flags.update(_outliers(raw, state, model, rng, dt))
+    mirror = facing_away(xyz) if model.mirror_behind else np.zeros(C, bool)
+    raw[mirror] = raw[mirror][:, MIRROR]
+    state[mirror] = state[mirror][:, MIRROR]
+    flags["mirror"] = np.repeat(mirror[:, None], J, axis=1)
     return Observation(raw, state, flags)
+
+
+# each joint's left/right twin (itself on the midline)
+MIRROR = np.array([_IX[j.replace("Left", "\0").replace("Right", "Left").replace("\0", "Right")]
+                   for j in TOPO.joints])
+
+
+def facing_away(xyz: Array, limit: float = 110.0) -> Mask:
+    """(C,) True where the body (C, 25, 3, camera space) faces more than ``limit`` degrees
+    away from the camera: its forward (spine up × the hips' left-to-right) against the
+    direction from the body to the camera."""
+    up = xyz[:, _IX["SpineShoulder"]] - xyz[:, _IX["SpineBase"]]
+    hips = xyz[:, _IX["HipRight"]] - xyz[:, _IX["HipLeft"]]
+    fwd = effects.rays(np.cross(up, hips))
+    to_cam = -effects.rays(xyz[:, _IX["SpineMid"]])
+    away: Mask = np.einsum("cd,cd->c", fwd, to_cam) < math.cos(math.radians(limit))
+    return away
 
 
 def _outliers(raw: Array, state: States, model: Model, rng: np.random.Generator, dt: float

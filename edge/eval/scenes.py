@@ -30,7 +30,7 @@ import numpy as np
 from edge import atomic
 from edge.core import recording, topology
 from edge.core.recording import Record
-from edge.eval import family
+from edge.eval import family, multi
 
 
 def slug(name: str) -> str:
@@ -85,6 +85,15 @@ def write_single(dst: Path, setting: family.Setting) -> Path:
     return write(dst, scene.records, single_arrays(scene), meta)
 
 
+def write_multi(dst: Path, setting: multi.MultiSetting) -> Path:
+    """Simulate one multi-sensor scene and write it."""
+    scene = multi.make(setting)
+    return write(dst, scene.records, scene.arrays(), scene.meta())
+
+
 def write_all(root: Path, quick: bool = False, data: Path | None = None) -> list[Path]:
-    """Every setting of the family under ``root``/single."""
-    return [write_single(root / "single" / slug(s.name), s) for s in family.family(quick, data)]
+    """Every setting of the family under ``root/single`` and every multi-sensor scene under
+    ``root/multi``."""
+    out = [write_single(root / "single" / slug(s.name), s) for s in family.family(quick, data)]
+    out += [write_multi(root / "multi" / slug(s.name), s) for s in multi.settings(quick)]
+    return out

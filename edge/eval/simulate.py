@@ -45,7 +45,7 @@ States = npt.NDArray[np.int8]
 
 _GROUP_INDEX = {g: i for i, g in enumerate(topology.GROUPS)}
 # capsules (joint, joint, radius m) that can hide joints behind them
-_CAPSULES = (
+CAPSULES = (
     ("SpineBase", "SpineShoulder", 0.12), ("Neck", "Head", 0.09),
     ("ShoulderLeft", "ElbowLeft", 0.05), ("ElbowLeft", "WristLeft", 0.04),
     ("WristLeft", "HandTipLeft", 0.04), ("ShoulderRight", "ElbowRight", 0.05),
@@ -169,9 +169,9 @@ def capsule_occlusion(xyz: Array) -> npt.NDArray[np.bool_]:
     """(C,J) True where a joint's image lies inside a capsule that is in front of it."""
     topo = topology.get("kinect_v2")
     ix = topo.index
-    a = np.array([ix[c[0]] for c in _CAPSULES])
-    b = np.array([ix[c[1]] for c in _CAPSULES])
-    r = np.array([c[2] for c in _CAPSULES])
+    a = np.array([ix[c[0]] for c in CAPSULES])
+    b = np.array([ix[c[1]] for c in CAPSULES])
+    r = np.array([c[2] for c in CAPSULES])
     z = np.maximum(xyz[..., 2], 0.3)
     uv = xyz[..., :2] / z[..., None]  # (C,J,2) image coordinates
     pa, pb = uv[:, a], uv[:, b]  # (C,K,2)
@@ -187,7 +187,7 @@ def capsule_occlusion(xyz: Array) -> npt.NDArray[np.bool_]:
     own = (np.arange(topo.n_joints)[:, None] == a) | (np.arange(topo.n_joints)[:, None] == b)
     hand_of = {ix[h] for hand in _HANDS for h in hand}
     # a hand's own capsule runs from the wrist to the tip: it does not hide the hand joints
-    for k, (_, cb, _r) in enumerate(_CAPSULES):
+    for k, (_, cb, _r) in enumerate(CAPSULES):
         if cb.startswith("HandTip"):
             side = "Left" if cb.endswith("Left") else "Right"
             for h in hand_of:
