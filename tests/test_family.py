@@ -185,3 +185,17 @@ def test_suite_scores_every_method_with_ratios() -> None:
     assert summ["edge"]["err_mm"][0] == summ["edge"]["err_mm"][1] == row["edge"]["err_mm"]
     text = suite.render(res)
     assert "| edge |" in text and "short" in text
+
+
+def test_suite_results_do_not_depend_on_the_number_of_processes() -> None:
+    take = family.Take(family.EXCERPT, 0.0, 1.5)
+    settings = [family.Setting("a", take, family.View(), family.TYPICAL, 1),
+                family.Setting("b", take, family.View(azimuth=90.0), family.TYPICAL, 2)]
+    one = suite.evaluate(settings, methods=("hold", "edge"), jobs=1)
+    two = suite.evaluate(settings, methods=("hold", "edge"), jobs=2)
+    for name, row in one.rows.items():
+        for m, r in row.items():
+            other = two.rows[name][m]
+            assert r.keys() == other.keys()
+            for k, v in r.items():  # identical, NaN where there is nothing to measure
+                assert v == other[k] or (math.isnan(v) and math.isnan(other[k])), (name, m, k)

@@ -3,6 +3,7 @@ walking between views and crossing, a sensor dropping out; valid SKEL/1 that edg
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from functools import cache
 from pathlib import Path
@@ -15,7 +16,7 @@ from edge import config
 from edge.cli import cli
 from edge.core import clean, frame
 from edge.core.frame import T
-from edge.eval import family, metrics, multi
+from edge.eval import family, metrics, multi, suite
 
 IX = family.TOPO.index
 SETTINGS = {s.name: s for s in multi.settings(quick=True)}
@@ -161,3 +162,17 @@ def test_scene_files_hold_the_truth_and_extrinsics(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["clean", str(d / "scene.jsonl"), str(out), "--rate", "60"])
     assert res.exit_code == 0 and "dropped: none; bad lines: 0" in res.output, res.output
     assert math.isfinite(float(z["t"][-1]))
+
+
+def test_each_sensor_alone_is_scored_for_fusion_to_beat() -> None:
+    s = dataclasses.replace(SETTINGS["side-on to a"], duration=4.0)
+    res = suite.evaluate_multi([s], methods=("hold", "edge"))
+    table = res.multi[s.name]
+    assert set(table) == {"a", "b"}
+    for sensor in ("a", "b"):
+        assert table[sensor]["edge"]["coverage"] > 0.8
+        assert math.isfinite(table[sensor]["hold"]["err_mm"])
+    # side-on to a: a sees less of the body, so a alone is worse than b alone
+    assert table["a"]["hold"]["hidden_mm"] > 0 and \
+        table["a"]["hold"]["err_mm"] > table["b"]["hold"]["err_mm"]
+    assert "side-on to a | a |" in suite.render_multi(res)

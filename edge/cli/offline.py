@@ -110,14 +110,17 @@ def import_ntu(src: str, dst: str, sensor: str, delay: float) -> None:
               help="Shared data (mocap, real recordings); default $EDGE_SHARED_DATA or "
                    "../shared/data beside the repository.")
 @click.option("--no-plots", is_flag=True, help="Only the tables.")
-@click.option("--no-family", is_flag=True, help="Skip the simulator family.")
+@click.option("--no-family", is_flag=True,
+              help="Skip the simulator family and the multi-sensor scenes.")
+@click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True,
+              help="Processes for the family and the multi-sensor scenes.")
 @click.option("--write-scenes", "scenes_dir", type=click.Path(file_okay=False), default=None,
               help="Only write the simulated scenes (family and multi-sensor) into this "
                    "directory: scene.jsonl, truth.npz, scene.json each.")
 @click.pass_context
 def eval_(ctx: click.Context, bvh_files: tuple[str, ...], out_dir: str, quick: bool,
-          data_dir: str | None, no_plots: bool, no_family: bool, scenes_dir: str | None
-          ) -> None:
+          data_dir: str | None, no_plots: bool, no_family: bool, jobs: int,
+          scenes_dir: str | None) -> None:
     """Measure edge against the baselines on simulated Kinect data and real recordings."""
     from pathlib import Path
 
@@ -140,7 +143,8 @@ def eval_(ctx: click.Context, bvh_files: tuple[str, ...], out_dir: str, quick: b
     try:
         ev = report.run_report(Path(out_dir), [Path(p) for p in bvh_files], quick=quick,
                                cfg=cfg, data=data, log=lambda s: click.echo(s, err=True),
-                               plots=not no_plots, family=not no_family)
+                               plots=not no_plots, family=not no_family,
+                               jobs=jobs)
     except (EdgeError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     if not ev.sets and not ev.real:

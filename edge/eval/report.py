@@ -276,6 +276,10 @@ def render(ev: Evaluation) -> str:
         from edge.eval import suite
 
         parts.append("### The simulator family\n\n" + suite.render(ev.family))
+        if ev.family.multi:
+            parts.append("### Multi-sensor scenes, each sensor alone (error at display time, "
+                         "mm, against the truth in that sensor's camera space)\n\n"
+                         + suite.render_multi(ev.family))
     if ev.cost:
         parts.append(f"Per-frame cost, one body, 25 joints: push {ev.cost['push_us']:.0f} µs, "
                      f"tick {ev.cost['tick_us']:.0f} µs (CPU time, best of 3).")
@@ -285,9 +289,10 @@ def render(ev: Evaluation) -> str:
 def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
                cfg: config.Config | None = None, data: Path | None = None,
                log: Callable[[str], None] = _quiet, plots: bool = True,
-               real: bool = True, family: bool = True) -> Evaluation:
+               real: bool = True, family: bool = True, jobs: int = 1) -> Evaluation:
     """Evaluate, write ``report.md`` and the PNGs into ``out``, and return the results.
-    ``family``: also score every method over the simulator family (``edge.eval.suite``)."""
+    ``family``: also score every method over the simulator family (``edge.eval.suite``) and,
+    unless ``quick``, each sensor of the multi-sensor scenes; on ``jobs`` processes."""
     cfg = cfg or config.Config()
     data = data or shared_data()
     specs = default_specs(quick, data)
@@ -304,7 +309,11 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
         from edge.eval import family as fam
         from edge.eval import suite
 
-        ev.family = suite.evaluate(fam.family(quick, data), cfg, log=log)
+        ev.family = suite.evaluate(fam.family(quick, data), cfg, log=log, jobs=jobs)
+        if not quick:
+            from edge.eval import multi
+
+            suite.evaluate_multi(multi.settings(), cfg, ev.family, log=log, jobs=jobs)
     if ev.example is not None:
         ev.cost = measure_cost(ev.example, cfg)
     out.mkdir(parents=True, exist_ok=True)

@@ -9,23 +9,30 @@ bone-length variation. Per setting, each method's error is also divided by the *
 its hidden-joint error by the paper method's — the targets of issue 12 (edge ≤ 0.8 × the best
 baseline, ≤ 0.3 × Holt's jitter, bones ≤ 1.5 %, hidden ≤ 0.5 × the paper's).
 
-Public API (stable): ``evaluate(settings, cfg, methods=METHODS, log) -> Result``,
+Public API (stable): ``evaluate(settings, cfg, methods=METHODS, log, jobs=1) -> Result``,
+``score(scene, cfg, methods) -> dict[method, dict[str, float]]`` for one scene,
 ``summary(result) -> dict[method, dict[key, (mean, worst)]]``, ``render(result) -> str``
 (Markdown), ``Result.rows[setting][method] -> dict[str, float]`` (``metrics.with_truth`` keys
-plus ``ratio_best``, ``ratio_holt_jitter``, ``ratio_paper_hidden``).
+plus ``ratio_best``, ``ratio_holt_jitter``, ``ratio_paper_hidden``). For the multi-sensor
+scenes of ``edge.eval.multi``: ``evaluate_multi(settings, cfg, …) -> Result`` fills
+``Result.multi[scene][sensor][method]`` with each sensor's own output scored against the truth
+in its camera space (what fusion must beat), ``render_multi(result)``.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
 from edge import config
-from edge.eval import family, metrics, report
+from edge.eval import family, metrics, multi, report
 
+_R = TypeVar("_R")
 BASELINES = ("hold", "holt", "1euro", "paper")
 KEYS = ("err_mm", "tracked_mm", "hidden_mm", "jitter_mm", "bone_pct", "ratio_best",
         "ratio_holt_jitter", "ratio_paper_hidden")
@@ -35,10 +42,13 @@ TARGETS = {"ratio_best": 0.8, "ratio_holt_jitter": 0.3, "bone_pct": 1.5,
 
 @dataclass
 class Result:
-    """Per setting name (in order), per method, the metrics; and each setting's description."""
+    """Per setting name (in order), per method, the metrics; and each setting's description.
+    ``multi``: per multi-sensor scene and sensor, per method, the metrics of that sensor's own
+    output against the truth in its own camera space (mean over the people)."""
 
     rows: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     settings: dict[str, family.Setting] = field(default_factory=dict)
+    multi: dict[str, dict[str, dict[str, dict[str, float]]]] = field(default_factory=dict)
 
 
 def _quiet(_message: str) -> None:
@@ -71,18 +81,102 @@ def score(scene: family.Scene, cfg: config.Config, methods: Sequence[str] = repo
     return row
 
 
+def _one(s: family.Setting, cfg: config.Config, methods: Sequence[str]
+         ) -> dict[str, dict[str, float]]:
+    return score(family.make(s), cfg, methods)
+
+
+def _map(fn: Callable[..., _R], items: Sequence[Any], cfg: config.Config,
+         methods: Sequence[str], jobs: int, log: Callable[[str], None], what: str) -> list[_R]:
+    """``fn(item, cfg, methods)`` for every item, in order, on ``jobs`` processes."""
+    if jobs <= 1 or len(items) < 2:
+        out = []
+        for item in items:
+            log(f"  {what}: {item.name}")
+            out.append(fn(item, cfg, methods))
+        return out
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(fn, item, cfg, methods) for item in items]
+        results = []
+        for item, fut in zip(items, futures, strict=True):
+            results.append(fut.result())
+            log(f"  {what}: {item.name}")
+        return results
+
+
 def evaluate(settings: Sequence[family.Setting], cfg: config.Config | None = None,
              methods: Sequence[str] = report.METHODS,
-             log: Callable[[str], None] = _quiet) -> Result:
-    """Simulate every setting and score every method on it."""
+             log: Callable[[str], None] = _quiet, jobs: int = 1) -> Result:
+    """Simulate every setting and score every method on it (on ``jobs`` processes; the
+    results do not depend on it)."""
     cfg = cfg or config.Config()
     res = Result()
-    for s in settings:
-        scene = family.make(s)
-        log(f"  family: {s.name} ({s.take.name}, {len(scene.records)} raw frames)")
-        res.rows[s.name] = score(scene, cfg, methods)
+    rows = _map(_one, settings, cfg, methods, jobs, log, "family")
+    for s, row in zip(settings, rows, strict=True):
+        res.rows[s.name] = row
         res.settings[s.name] = s
     return res
+
+
+def score_multi(scene: multi.MultiScene, cfg: config.Config,
+                methods: Sequence[str] = report.METHODS) -> dict[str, dict[str, dict[str, float]]]:
+    """Each sensor's single-sensor output (``skeleton/corrected/<sensor>``) of every method
+    on a multi-sensor scene, scored per person against the truth in that sensor's own camera
+    space (``multi.person_track``), averaged over the people: what fusion has to beat."""
+    run = report.runners(cfg)
+    outs = {m: run[m](scene.records) for m in methods}
+    table: dict[str, dict[str, dict[str, float]]] = {}
+    for sensor in scene.sensors:
+        table[sensor] = {}
+        for m in methods:
+            rows = []
+            for p in range(scene.xyz.shape[0]):
+                truth = scene.truth(p, sensor)
+                tr, switches = multi.person_track(outs[m], truth,
+                                                  f"{cfg.daemon.corrected_prefix}/{sensor}")
+                if len(tr.tau) > 2:
+                    r = metrics.with_truth(tr, truth, cfg.pipeline.rate)
+                    r["id_switches"] = float(switches)
+                    r["coverage"] = len(tr.tau) / (cfg.pipeline.rate * scene.setting.duration)
+                    rows.append(r)
+            table[sensor][m] = report.mean_rows(rows) if rows else {}
+    return table
+
+
+def _one_multi(s: multi.MultiSetting, cfg: config.Config, methods: Sequence[str]
+               ) -> dict[str, dict[str, dict[str, float]]]:
+    return score_multi(multi.make(s), cfg, methods)
+
+
+def evaluate_multi(scenes: Sequence[multi.MultiSetting], cfg: config.Config | None = None,
+                   res: Result | None = None, methods: Sequence[str] = report.METHODS,
+                   log: Callable[[str], None] = _quiet, jobs: int = 1) -> Result:
+    """``score_multi`` over multi-sensor scenes, into ``res`` (a new Result by default)."""
+    cfg = cfg or config.Config()
+    res = res or Result()
+    tables = _map(_one_multi, scenes, cfg, methods, jobs, log, "multi-sensor")
+    for s, table in zip(scenes, tables, strict=True):
+        res.multi[s.name] = table
+    return res
+
+
+def render_multi(res: Result) -> str:
+    """The per-sensor table of the multi-sensor scenes: error at display time (mm) of each
+    method on each sensor alone, and edge's hidden-joint error and jitter."""
+    if not res.multi:
+        return ""
+    methods = list(next(iter(next(iter(res.multi.values())).values())))
+    lines = ["| scene | sensor | " + " | ".join(methods) + " | edge hidden mm | edge jitter "
+             "| seen % |", "|---|---|" + "---:|" * (len(methods) + 3)]
+    for name, per_sensor in res.multi.items():
+        for sensor, row in per_sensor.items():
+            e = row.get("edge", {})
+            lines.append(f"| {name} | {sensor} | " + " | ".join(
+                _f(row[m].get("err_mm", float("nan"))) for m in methods)
+                + f" | {_f(e.get('hidden_mm', float('nan')))}"
+                f" | {_f(e.get('jitter_mm', float('nan')))}"
+                f" | {_f(100 * e.get('coverage', float('nan')), 0)} |")
+    return "\n".join(lines) + "\n"
 
 
 def summary(res: Result) -> dict[str, dict[str, tuple[float, float]]]:
