@@ -247,6 +247,7 @@ def test_eval_command_quick_without_shared_data(tmp_path: Path,
     r = CliRunner().invoke(cli, ["eval", "--quick", "--bvh", str(EXCERPT), "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "| edge |" in r.output and "Real Kinect v2" in r.output  # bundled recordings
+    assert "Over the family (7 settings)" in r.output  # the quick family, on the excerpt
     assert (out / "report.md").exists()
     for png in ("error_over_time.png", "trajectory.png", "skeletons.png"):
         assert 5_000 < (out / png).stat().st_size < 200_000

@@ -199,3 +199,14 @@ def test_suite_results_do_not_depend_on_the_number_of_processes() -> None:
             assert r.keys() == other.keys()
             for k, v in r.items():  # identical, NaN where there is nothing to measure
                 assert v == other[k] or (math.isnan(v) and math.isnan(other[k])), (name, m, k)
+
+
+def test_drift_and_ar1_are_unit_variance_with_their_time_constants() -> None:
+    rng = np.random.default_rng(0)
+    d = effects.drift(rng, 6000, (40,), 1 / 30, 2.0)
+    assert d.std() == pytest.approx(1.0, rel=0.15)
+    assert np.abs(np.diff(d, axis=0)).mean() < 0.05  # slow
+    n = effects.ar1(rng, (6000, 40), 1 / 30, 0.5)
+    assert n.std() == pytest.approx(1.0, rel=0.05)
+    lag = float(np.mean(n[15:] * n[:-15]))  # 0.5 s later
+    assert lag == pytest.approx(math.exp(-1.0), abs=0.05)

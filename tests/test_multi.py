@@ -176,3 +176,10 @@ def test_each_sensor_alone_is_scored_for_fusion_to_beat() -> None:
     assert table["a"]["hold"]["hidden_mm"] > 0 and \
         table["a"]["hold"]["err_mm"] > table["b"]["hold"]["err_mm"]
     assert "side-on to a | a |" in suite.render_multi(res)
+
+
+def test_fused_states_are_the_best_any_sensor_gave() -> None:
+    sc = scene("side-on to a")
+    a, best = sc.truth(0).state, sc.truth(0, any_sensor=True).state
+    assert np.all(best >= a)
+    assert (best == T).mean() > (a == T).mean() + 0.1  # b sees what a cannot

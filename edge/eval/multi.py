@@ -287,13 +287,23 @@ class MultiScene:
         angle = math.degrees(math.acos(float(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0))))
         return angle, 1e3 * float(np.linalg.norm(true[:3, 3] - estimate[:3, 3]))
 
-    def truth(self, person: int = 0, sensor: str | None = None) -> single.Truth:
+    def truth(self, person: int = 0, sensor: str | None = None, any_sensor: bool = False
+              ) -> single.Truth:
         """A ``simulate.Truth`` for ``metrics.with_truth``: the person in a's camera space (or
         in ``sensor``'s own, following its bump), with the states that sensor (default: a)
-        reported at its captures (N where it did not see the person)."""
+        reported at its captures (N where it did not see the person). ``any_sensor``: at a's
+        captures, the best state any sensor gave each joint in its newest capture (T if any
+        tracked it, as the fused stream's states)."""
         name = sensor or self.reference
         st = self.sensors[name]
         state = np.where(st.present[person][:, None], st.state[person], N).astype(np.int8)
+        if any_sensor:
+            for other in self.sensors.values():
+                k = np.clip(np.searchsorted(other.tc, st.tc, side="right") - 1, 0,
+                            len(other.tc) - 1)
+                seen = np.where(other.present[person][k][:, None], other.state[person][k], N)
+                seen[st.tc < other.tc[0]] = N
+                state = np.maximum(state, seen).astype(np.int8)  # N < I < T
         xyz = self.xyz[person]
         if sensor is not None and sensor != self.reference:
             xyz = self._in_sensor(self.world[person], sensor)
