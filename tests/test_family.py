@@ -185,6 +185,7 @@ def test_suite_scores_every_method_with_ratios() -> None:
     assert summ["edge"]["err_mm"][0] == summ["edge"]["err_mm"][1] == row["edge"]["err_mm"]
     text = suite.render(res)
     assert "| edge |" in text and "short" in text
+    assert suite.render_detail(res).count("| short |") == 4
 
 
 def test_suite_results_do_not_depend_on_the_number_of_processes() -> None:

@@ -275,7 +275,9 @@ def render(ev: Evaluation) -> str:
     if ev.family is not None and ev.family.rows:
         from edge.eval import suite
 
-        parts.append("### The simulator family\n\n" + suite.render(ev.family))
+        parts.append("### The simulator family\n\n" + suite.render(ev.family)
+                     + "\n#### Every method on every setting\n\n"
+                     + suite.render_detail(ev.family))
         if ev.family.multi:
             parts.append("### Multi-sensor scenes, each sensor alone (error at display time, "
                          "mm, against the truth in that sensor's camera space)\n\n"

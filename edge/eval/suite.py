@@ -12,8 +12,9 @@ baseline, ≤ 0.3 × Holt's jitter, bones ≤ 1.5 %, hidden ≤ 0.5 × the paper
 Public API (stable): ``evaluate(settings, cfg, methods=METHODS, log, jobs=1) -> Result``,
 ``score(scene, cfg, methods) -> dict[method, dict[str, float]]`` for one scene,
 ``summary(result) -> dict[method, dict[key, (mean, worst)]]``, ``render(result) -> str``
-(Markdown), ``Result.rows[setting][method] -> dict[str, float]`` (``metrics.with_truth`` keys
-plus ``ratio_best``, ``ratio_holt_jitter``, ``ratio_paper_hidden``). For the multi-sensor
+(Markdown), ``render_detail(result)`` (every method on every setting),
+``Result.rows[setting][method] -> dict[str, float]`` (``metrics.with_truth`` keys plus
+``ratio_best``, ``ratio_holt_jitter``, ``ratio_paper_hidden``). For the multi-sensor
 scenes of ``edge.eval.multi``: ``evaluate_multi(settings, cfg, …) -> Result`` fills
 ``Result.multi[scene][sensor][method]`` with each sensor's own output scored against the truth
 in its camera space (what fusion must beat), ``render_multi(result)``.
@@ -213,6 +214,20 @@ def describe(s: family.Setting) -> str:
     if m.clock_offset:
         parts.append(f"clock +{m.clock_offset:.0f} s")
     return ", ".join(parts)
+
+
+def render_detail(res: Result) -> str:
+    """Every method on every setting: error, tracked and hidden-joint error, jitter, bone
+    variation and the ratio to the setting's best baseline."""
+    lines = ["| setting | method | error mm | tracked mm | hidden mm | jitter mm/frame² "
+             "| bone var % | ÷ best baseline |", "|---|---|" + "---:|" * 6]
+    for name, row in res.rows.items():
+        for m, r in row.items():
+            lines.append(f"| {name} | {m} | " + " | ".join(
+                _f(r[k], 2 if k == "ratio_best" else 1)
+                for k in ("err_mm", "tracked_mm", "hidden_mm", "jitter_mm", "bone_pct",
+                          "ratio_best")) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def render(res: Result) -> str:
