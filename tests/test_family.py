@@ -58,6 +58,15 @@ def test_white_noise_across_and_along_the_ray() -> None:
     assert abs(lag1) < 0.1  # white
 
 
+def test_heavy_tailed_noise_keeps_its_size_and_has_tails() -> None:
+    sc = _scene(dataclasses.replace(BARE, across=0.006, ratio=1.5, tail_df=3.0), seconds=7.0)
+    e = sc.raw - sc.capture
+    along = np.einsum("cjd,cjd->cj", e, effects.rays(sc.capture))
+    assert np.median(np.abs(along)) < 0.6745 * 0.009  # a core narrower than a Gaussian's
+    assert np.percentile(np.abs(along), 99.9) > 4.0 * 0.009  # and tails far wider
+    assert along.std() == pytest.approx(0.009, rel=0.35)
+
+
 def test_correlated_noise_has_its_correlation_time() -> None:
     tau = 0.3
     sc = _scene(dataclasses.replace(BARE, corr=0.006, corr_tau=tau, ratio=1.5))

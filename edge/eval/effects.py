@@ -45,6 +45,13 @@ def ar1(rng: np.random.Generator, shape: tuple[int, ...], dt: float, tau: float)
     return out
 
 
+def student(rng: np.random.Generator, shape: tuple[int, ...], df: float) -> Array:
+    """Unit-variance Student-t noise with ``df`` > 2 degrees of freedom: heavy tails (a few
+    samples many σ out) around a Gaussian-looking core; t · √((ν − 2)/ν)."""
+    out: Array = rng.standard_t(df, shape) * math.sqrt((df - 2.0) / df)
+    return out
+
+
 def ray_noise(unit: Array, across: float, ratio: float, n: Array) -> Array:
     """Shape unit-variance noise ``n`` (C, J, 3) to σ = ``across`` m along each axis across the
     viewing ray ``unit`` (C, J, 3) and ``ratio`` × that along it:

@@ -4,8 +4,9 @@
 estimator. This family varies, widely and independently of what the estimator assumes, every
 way a depth sensor and its link go wrong (``edge/eval/effects.py`` has one function per effect):
 
-* **noise** across the viewing ray (σ 2–15 mm) and 1.5–2× along it; white and temporally
-  correlated (AR(1), τ 0.1–0.5 s); optionally growing with depth and larger on hands and feet;
+* **noise** across the viewing ray (σ 2–15 mm) and 1.5–2× along it; white (Gaussian or
+  heavy-tailed Student-t) and temporally correlated (AR(1), τ 0.1–0.5 s); optionally growing
+  with depth and larger on hands and feet;
 * **bias**: a slowly drifting offset per joint (a few mm to 2 cm, τ 3–10 s);
 * **scale drift** of the whole body about its middle (a few per cent);
 * **outliers**: single-frame jumps, a joint (with its children) snapping onto another body part
@@ -22,7 +23,7 @@ way a depth sensor and its link go wrong (``edge/eval/effects.py`` has one funct
 Public API (stable; the estimator and fusion work call these):
 
 * ``family(quick=False, data=None) -> list[Setting]`` — the settings, deterministic. Quick: 7
-  settings on the bundled 8 s excerpt (``edge/data/cmu_01_01_8s.bvh.gz``); full: 24 on the
+  settings on the bundled 8 s excerpt (``edge/data/cmu_01_01_8s.bvh.gz``); full: 25 on the
   shared CMU takes (``../shared/data/mocap/cmu_bvh``) when present, else on the excerpt.
 * ``make(setting) -> Scene`` — simulate one setting (seeded by ``setting.seed``).
 * ``simulate(world, dt, view, model, seed, …) -> Scene`` — any mocap ``(T, 25, 3)`` m, y up.
@@ -93,6 +94,7 @@ class Model:
 
     across: float = 0.005  # white noise σ per axis across the viewing ray
     ratio: float = 1.7  # along the ray ÷ across it (white and correlated noise)
+    tail_df: float = 0.0  # white noise Student-t with this many degrees of freedom (0: Gaussian)
     corr: float = 0.0  # temporally correlated noise σ across the ray
     corr_tau: float = 0.2  # its correlation time
     depth_power: float = 0.0  # noise × (depth ÷ the body's median depth)^p
@@ -214,8 +216,9 @@ def observe(xyz: Array, model: Model, rng: np.random.Generator,
     if model.depth_power:
         depth = xyz[..., 2]
         gain *= (depth / np.median(depth[:, _IX["SpineMid"]])) ** model.depth_power
-    noise = effects.ray_noise(unit, model.across, model.ratio,
-                              effects.ar1(rng, (C, J, 3), dt, 0.0))
+    white = (effects.student(rng, (C, J, 3), model.tail_df) if model.tail_df > 2.0
+             else effects.ar1(rng, (C, J, 3), dt, 0.0))
+    noise = effects.ray_noise(unit, model.across, model.ratio, white)
     if model.corr > 0:
         noise += effects.ray_noise(unit, model.corr, model.ratio,
                                    effects.ar1(rng, (C, J, 3), dt, model.corr_tau))
@@ -429,6 +432,7 @@ def _named() -> list[tuple[str, View, Model]]:
         ("clock offset, lost frames", v, _R(m, clock_offset=3725.4, clock_drift=1e-4,
                                            drop_p=0.03)),
         ("noisy hands and feet", v, _R(m, across=0.006, extremity=2.5)),
+        ("heavy-tailed noise", v, _R(m, across=0.006, tail_df=3.0)),
         ("harsh", View(azimuth=70.0, distance=3.8),
          _R(m, across=0.012, ratio=2.0, corr=0.006, corr_tau=0.3, bias=0.015, scale=0.03,
             send_rate=15.0, latency=0.025, extremity=2.0, **OUTLIERS)),
@@ -442,6 +446,7 @@ def _drawn(rng: np.random.Generator, i: int) -> tuple[str, View, Model]:
                 height=float(u(0.4, 2.0)), turn=float(u(0.0, 40.0)),
                 turn_period=float(u(5.0, 12.0)), travel=float(u(0.0, 0.6)))
     model = Model(across=float(u(0.002, 0.015)), ratio=float(u(1.5, 2.0)),
+                  tail_df=float(rng.choice([0.0, 3.0, 5.0])),
                   corr=float(u(0.0, 0.01)), corr_tau=float(u(0.1, 0.5)),
                   depth_power=float(rng.choice([0.0, 2.0])), extremity=float(u(1.0, 2.5)),
                   bias=float(u(0.002, 0.02)), bias_tau=float(u(3.0, 10.0)),

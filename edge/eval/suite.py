@@ -206,6 +206,12 @@ def describe(s: family.Setting) -> str:
              f"az {v.azimuth:+.0f}° {v.distance:.1f} m h {v.height:.1f} m"]
     if m.corr:
         parts.append(f"corr {1e3 * m.corr:.0f} mm/{m.corr_tau:.1f} s")
+    if m.tail_df:
+        parts.append(f"Student-t ν {m.tail_df:g}")
+    if m.extremity != 1.0:
+        parts.append(f"hands/feet ×{m.extremity:.1f}")
+    if m.depth_power:
+        parts.append(f"noise ∝ depth^{m.depth_power:g}")
     parts.append(f"bias {1e3 * m.bias:.0f} mm")
     if m.scale:
         parts.append(f"scale {100 * m.scale:.0f} %")
