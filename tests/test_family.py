@@ -14,7 +14,7 @@ from edge import config
 from edge.cli import cli
 from edge.core import frame, topology
 from edge.core.frame import I, N, T
-from edge.eval import effects, family, suite
+from edge.eval import effects, family, scenes, suite
 
 TOPO = topology.get()
 IX = TOPO.index
@@ -170,9 +170,9 @@ def test_send_rate_latency_and_clock(rate: float) -> None:
 
 def test_scene_files_are_valid_skel_that_edge_clean_accepts(tmp_path: Path) -> None:
     runner = CliRunner()
-    res = runner.invoke(cli, ["eval", "--quick", "--write-scenes", str(tmp_path)])
-    assert res.exit_code == 0, res.output
-    harsh = tmp_path / "single" / "harsh"
+    setting = next(s for s in family.family(quick=True) if s.name == "harsh")
+    harsh = scenes.write_single(tmp_path / "single" / scenes.slug(setting.name), setting)
+    assert harsh.name == "harsh"
     truth = np.load(harsh / "truth.npz")
     assert truth["xyz"].shape[1:] == (25, 3) and truth["capture"].shape == truth["raw"].shape
     out = tmp_path / "out.jsonl"

@@ -16,7 +16,7 @@ from edge import config
 from edge.cli import cli
 from edge.core import clean, frame
 from edge.core.frame import T
-from edge.eval import family, metrics, multi, suite
+from edge.eval import family, metrics, multi, scenes, suite
 
 IX = family.TOPO.index
 SETTINGS = {s.name: s for s in multi.settings(quick=True)}
@@ -152,6 +152,9 @@ def test_edge_clean_takes_a_multi_sensor_recording_and_the_truth_scores_it() -> 
 def test_scene_files_hold_the_truth_and_extrinsics(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["eval", "--quick", "--write-scenes", str(tmp_path)])
     assert res.exit_code == 0, res.output
+    assert f"wrote {len(family.QUICK) + len(SETTINGS)} scenes" in res.output
+    for s in family.family(quick=True):
+        assert (tmp_path / "single" / scenes.slug(s.name) / "scene.jsonl").stat().st_size > 0
     d = tmp_path / "multi" / "b-bumped-mid-recording"
     z = np.load(d / "truth.npz")
     sc = scene("b bumped mid-recording")
