@@ -220,3 +220,22 @@ def test_drift_and_ar1_are_unit_variance_with_their_time_constants() -> None:
     assert n.std() == pytest.approx(1.0, rel=0.05)
     lag = float(np.mean(n[15:] * n[:-15]))  # 0.5 s later
     assert lag == pytest.approx(math.exp(-1.0), abs=0.05)
+
+
+def test_the_family_spans_the_ranges_it_claims() -> None:
+    full = family.family(data=None)
+    m = [s.model for s in full]
+    v = [s.view for s in full]
+    assert min(x.across for x in m) <= 0.002 and max(x.across for x in m) >= 0.015
+    assert min(x.ratio for x in m) <= 1.5 and max(x.ratio for x in m) >= 2.0
+    assert max(x.corr for x in m) >= 0.01 and max(x.bias for x in m) >= 0.02
+    assert max(x.scale for x in m) >= 0.04 and {x.tail_df for x in m} >= {0.0, 3.0}
+    assert {x.send_rate for x in m} == {15.0, 20.0, 30.0}
+    assert min(x.latency for x in m) <= 0.010 and max(x.latency for x in m) >= 0.025
+    assert max(x.jump_rate for x in m) >= 1 and max(x.swap_rate for x in m) >= 0.2
+    assert max(x.clock_offset for x in m) > 3600
+    azimuths = {abs((x.azimuth + 180) % 360 - 180) for x in v}
+    assert min(azimuths) == 0 and any(40 <= a <= 50 for a in azimuths)
+    assert any(80 <= a <= 100 for a in azimuths) and max(azimuths) >= 150
+    assert min(x.height for x in v) <= 0.5 and max(x.height for x in v) >= 2.0
+    assert min(x.distance for x in v) <= 2.0 and max(x.distance for x in v) >= 3.8
