@@ -39,8 +39,9 @@ import numpy as np
 import paho.mqtt.client as paho
 from paho.mqtt.enums import CallbackAPIVersion
 
-from edge import sensor, users
+from edge import users
 from edge.core import frame
+from edge.sensors import standin as sensor
 
 HOST = "127.0.0.1"
 HZ = os.sysconf("SC_CLK_TCK")

@@ -21,9 +21,9 @@ import pytest
 from click.testing import CliRunner
 from conftest import BrokerProcess, PahoClient
 
-from edge import sensor
 from edge.cli import cli
 from edge.core import frame
+from edge.sensors import standin as sensor
 
 RAW = "skeleton/raw/k1"
 OUT = "skeleton/corrected/k1"

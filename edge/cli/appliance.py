@@ -93,7 +93,7 @@ def demo(ctx: click.Context, backend: str | None, host: str | None, port: int | 
          sensor_rate: float, duration: float | None) -> None:
     """The appliance plus a built-in sensor stand-in: no hardware needed."""
     from edge import mqtt, supervise
-    from edge import sensor as standin
+    from edge.sensors import standin
 
     setup_logging("edge-demo")
     cfg, children = _appliance(ctx, backend, host, port, ws_port, http_port)

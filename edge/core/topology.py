@@ -11,6 +11,7 @@ import tomllib
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -132,10 +133,22 @@ def get(name: str = "kinect_v2") -> Topology:
     return build(table["name"], [tuple(r) for r in table["joints"]], table["frame"])
 
 
+@cache
 def names() -> list[str]:
-    """Names of the bundled topologies."""
+    """Names of the bundled topologies: the tables with ``joints`` (the folder also holds
+    landmark mappings such as ``mediapipe_pose``, which are not topologies)."""
     files = resources.files("edge.core.topologies").iterdir()
-    return sorted(f.name.removesuffix(".toml") for f in files if f.name.endswith(".toml"))
+    return sorted(f.name.removesuffix(".toml") for f in files
+                  if f.name.endswith(".toml") and "joints" in tomllib.loads(f.read_text()))
+
+
+def table(name: str) -> dict[str, Any]:
+    """A bundled table of the topologies folder (a topology or a mapping), parsed."""
+    try:
+        text = resources.files("edge.core.topologies").joinpath(f"{name}.toml").read_text()
+    except FileNotFoundError:
+        raise EdgeError(f"no bundled table {name!r} in edge/core/topologies") from None
+    return tomllib.loads(text)
 
 
 def get_checked(name: str) -> Topology:
