@@ -215,10 +215,12 @@ class Replay:
                  first_id: int = 72057594037931101) -> None:
         clips = []
         for path in paths:
+            with open(path, encoding="utf-8") as fh:  # the recording's own RelativeTime ticks
+                first = int(fh.readline().split(",", 1)[0])
             ticks, rows = [], []
             for rec in importers.laban(path, delay=0.0):
                 f = frame.parse(rec.payload)
-                ticks.append(round(f.t / TICKS))
+                ticks.append(first + round(f.t / TICKS))
                 rows.append(f.bodies[0])
             clips.append((ticks, rows))
         if not clips or not clips[0][0]:

@@ -98,7 +98,7 @@ class Publisher:
     """Publishes the newest offered frame on ``topic``; ``with Publisher(...) as p:``."""
 
     def __init__(self, cfg: config.Mqtt, topic: str, rate: float | None = None,
-                 clock: Callable[[], float] = time.monotonic, ack_timeout: float = 1.0) -> None:
+                 clock: Callable[[], float] = time.monotonic, ack_timeout: float = 5.0) -> None:
         self.cfg, self.topic, self.clock = cfg, topic, clock
         self.ack_timeout = ack_timeout
         self.stats = Stats()
@@ -195,7 +195,7 @@ class Publisher:
         self.connected.set()
 
     def _on_disconnect(self, _c: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None) -> None:
-        if self.connected.is_set():
+        if self.connected.is_set() and not self._closing:
             log.warning("lost the broker (%s); reconnecting", rc)
         self.connected.clear()
         with self._cond:
@@ -235,8 +235,8 @@ class Publisher:
             else:
                 if self.connected.is_set() and not self._closing and not info.is_published():
                     st.unacked += 1
-                    log.warning("no PUBACK within %g s (may %s publish on %s?)",
-                                self.ack_timeout, self.cfg.username or "anonymous", self.topic)
+                    log.warning("no PUBACK within %g s: the broker or the network stalls",
+                                self.ack_timeout)
 
 
 def report_every(pub: Publisher, seconds: float, stop: threading.Event) -> threading.Thread:

@@ -1,0 +1,411 @@
+"""The sensor publishers' shared parts and ``edge sensor kinect``.
+
+The landmark maths (edge/core/landmarks.py) on synthetic cameras; the publisher's thinning; the
+Kinect reader against ``kinect.Replay``, a stand-in for pykinect2's ``PyKinectRuntime`` that
+replays the recorded Kinect v2 frames of tests/data (the SDK itself needs Windows and a sensor);
+and the Kinect publisher through real brokers with a sensor account: the SKEL/1 contract, a
+broker restart, and a paused broker (no burst of stale frames afterwards).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import BrokerProcess
+
+from edge import config, importers, mqtt, users
+from edge.cli import cli
+from edge.core import frame, landmarks, topology
+from edge.sensors import kinect, publish
+
+DATA = Path(__file__).parent / "data"
+CSV = DATA / "Ges01_wavehand.csv"
+PASSWORD = "pw-sensor-k1"
+
+
+# ---- the landmark maths -----------------------------------------------------------------------
+
+def test_mapping_covers_every_kinect_joint_and_is_not_a_topology() -> None:
+    m = landmarks.mapping("mediapipe_pose")
+    topo = topology.get("kinect_v2")
+    assert len(m.landmarks) == 33 and m.weights.shape == (topo.n_joints, 33)
+    np.testing.assert_allclose(m.weights.sum(axis=1), 1.0)
+    assert "mediapipe_pose" not in topology.names()
+    assert {"kinect_v1", "kinect_v2"} <= set(topology.names())
+    derived = [topo.joints[j] for j in range(topo.n_joints) if (m.weights[j] != 0).sum() > 1]
+    assert {"SpineBase", "SpineMid", "Neck", "SpineShoulder", "Head"} <= set(derived)
+    assert m.cap[topo.index["HandTipLeft"]] == frame.I
+    assert m.cap[topo.index["ElbowLeft"]] == frame.T
+
+
+def _person(rng: np.random.Generator) -> np.ndarray:
+    """33 world landmarks (camera axes, m, hip-centred) of a roughly human shape."""
+    m = landmarks.mapping()
+    pos = {n: np.zeros(3) for n in m.landmarks}
+    for side, sx in (("left", 1.0), ("right", -1.0)):
+        pos[f"{side}_shoulder"] = np.array([0.18 * sx, -0.5, 0.0])
+        pos[f"{side}_elbow"] = np.array([0.22 * sx, -0.22, 0.05])
+        pos[f"{side}_wrist"] = np.array([0.2 * sx, 0.02, -0.1])
+        pos[f"{side}_hip"] = np.array([0.1 * sx, 0.0, 0.0])
+        pos[f"{side}_knee"] = np.array([0.11 * sx, 0.45, 0.02])
+        pos[f"{side}_ankle"] = np.array([0.11 * sx, 0.88, 0.05])
+        pos[f"{side}_ear"] = np.array([0.07 * sx, -0.68, 0.02])
+    out = np.array([pos[n] for n in m.landmarks])
+    return out + rng.normal(0, 0.01, out.shape)
+
+
+def _project(world: np.ndarray, T: np.ndarray, f: float, w: int, h: int) -> np.ndarray:
+    cam = world + T
+    return np.stack([f * cam[:, 0] / cam[:, 2] + w / 2, f * cam[:, 1] / cam[:, 2] + h / 2], 1)
+
+
+@pytest.mark.parametrize("T", [(0.0, 0.0, 2.5), (0.4, -0.2, 1.5), (-0.8, 0.3, 4.0)])
+def test_place_recovers_where_the_person_stands(T: tuple[float, float, float]) -> None:
+    rng = np.random.default_rng(4)
+    world = _person(rng)
+    w, h = 640, 480
+    f = landmarks.focal_px(w, 65.0)
+    uv = _project(world, np.array(T), f, w, h)
+    got = landmarks.place(world, uv, np.ones(len(world)), f, w / 2, h / 2)
+    assert got is not None
+    np.testing.assert_allclose(got, T, atol=1e-9)
+    # 2 px of detection noise: still within a few cm at these distances
+    noisy = uv + rng.normal(0, 2.0, uv.shape)
+    got = landmarks.place(world, noisy, np.ones(len(world)), f, w / 2, h / 2)
+    assert got is not None and np.abs(got - T).max() < 0.05 * T[2]
+
+
+def test_place_needs_three_landmarks_and_a_sane_depth() -> None:
+    world = _person(np.random.default_rng(1))
+    f = landmarks.focal_px(640, 65.0)
+    uv = _project(world, np.array([0, 0, 2.0]), f, 640, 480)
+    weight = np.zeros(len(world))
+    weight[:2] = 1.0
+    assert landmarks.place(world, uv, weight, f, 320, 240) is None
+    tiny = world * 0.01  # a 2 cm "person" at 2 m would have to be 2 cm away: refused
+    assert landmarks.place(tiny, uv, np.ones(len(world)), f, 320, 240) is None
+
+
+def test_focal_length_from_the_field_of_view() -> None:
+    assert landmarks.focal_px(640, 90.0) == pytest.approx(320.0)
+    assert landmarks.focal_px(1280, 65.0) == pytest.approx(640 / np.tan(np.radians(32.5)))
+
+
+def test_to_kinect_axes_states_and_placement() -> None:
+    m = landmarks.mapping()
+    world = _person(np.random.default_rng(2))
+    w, h, fov = 640, 480, 65.0
+    T = np.array([0.3, 0.1, 2.2])
+    uv = _project(world, T, landmarks.focal_px(w, fov), w, h) / np.array([w, h])
+    vis = np.full(33, 0.9)
+    li = {n: i for i, n in enumerate(m.landmarks)}
+    vis[li["left_elbow"]] = 0.3  # occluded but in the image: inferred
+    vis[li["right_wrist"]] = 0.02  # not seen: not tracked
+    uv[li["left_ankle"]] = (0.5, 1.05)  # just below the image: at most inferred
+    uv[li["right_ankle"]] = (0.5, 1.3)  # far outside: not tracked
+    got = landmarks.to_kinect(m, world, uv, vis, w, h, fov)
+    assert got is not None
+    xyz, state = got
+    k = topology.get("kinect_v2").index
+    # Kinect camera space: +x to the sensor's left, so the person's left is at smaller x
+    assert xyz[k["ShoulderLeft"], 0] < xyz[k["ShoulderRight"], 0]
+    assert xyz[k["Head"], 1] > xyz[k["SpineBase"], 1] > xyz[k["AnkleLeft"], 1]  # +y up
+    np.testing.assert_allclose(xyz[k["SpineBase"]], [-0.3, -0.1, 2.2], atol=0.03)
+    assert state[k["ShoulderLeft"]] == frame.T and state[k["Head"]] == frame.T
+    assert state[k["ElbowLeft"]] == frame.I
+    assert state[k["WristRight"]] == frame.N and state[k["HandRight"]] == frame.N
+    assert state[k["AnkleLeft"]] == frame.I and state[k["AnkleRight"]] == frame.N
+    assert state[k["HandTipLeft"]] == frame.I  # extrapolated: never tracked
+    # a midpoint is as good as its worse end
+    assert state[k["SpineShoulder"]] == frame.T
+    # bone lengths come from the metric landmarks, whatever the distance
+    arm = np.linalg.norm(xyz[k["ShoulderLeft"]] - xyz[k["ElbowLeft"]])
+    assert arm == pytest.approx(np.linalg.norm(world[li["left_shoulder"]]
+                                               - world[li["left_elbow"]]))
+
+
+# ---- thinning ---------------------------------------------------------------------------------
+
+def test_thinner_keeps_every_frame_or_the_rate() -> None:
+    t = np.arange(300) / 30.0 + np.random.default_rng(0).normal(0, 0.002, 300)
+    assert all(publish.Thinner(None).accept(x) for x in t)
+    th = publish.Thinner(15.0)
+    kept = [x for x in t if th.accept(x)]
+    assert len(kept) == pytest.approx(150, abs=2)
+    th = publish.Thinner(10.0)
+    kept = [x for x in t if th.accept(x)]
+    assert len(kept) == pytest.approx(100, abs=2)
+    assert np.diff(kept).min() > 0.08
+    th = publish.Thinner(10.0)  # after a gap the schedule restarts instead of catching up
+    assert th.accept(0.0) and th.accept(5.0) and not th.accept(5.03) and th.accept(5.1)
+
+
+# ---- the Kinect reader against its stand-in ---------------------------------------------------
+
+def test_replay_looks_like_pykinect2_and_converts_to_skel1() -> None:
+    rt = kinect.Replay([str(CSV)], speed=20.0)
+    try:
+        deadline = time.monotonic() + 5
+        while not rt.has_new_body_frame() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        data = rt.get_last_body_frame()
+        assert data is not None and len(data.bodies) == kinect.MAX_BODIES
+        assert sum(b.is_tracked for b in data.bodies) == 1
+        t, bodies, extra = kinect.convert(data)
+    finally:
+        rt.close()
+    first = next(importers.laban(CSV, delay=0.0))
+    rec = frame.parse(first.payload).bodies[0]
+    ticks0 = int(CSV.read_text().split(",", 1)[0])
+    assert t is not None and t >= ticks0 * 1e-7  # the sensor clock: RelativeTime in s
+    assert len(bodies) == 1 and bodies[0].id == "72057594037931101"
+    assert bodies[0].xyz is not None and bodies[0].state is not None
+    assert bodies[0].xyz.shape == (25, 3) and set(bodies[0].state.tolist()) <= {0, 1, 2}
+    assert np.abs(bodies[0].xyz).max() < 5 and rec.xyz is not None
+    assert extra["floor"] == "0.0000,0.9952,0.0980,1.1301"
+    # the header key survives the wire
+    f = frame.parse(frame.serialize(frame.Frame(1, t, bodies, extra)))
+    assert f.extra["floor"] == extra["floor"] and f.bodies[0].id == bodies[0].id
+
+
+def test_convert_reads_two_bodies_and_drops_non_finite_joints() -> None:
+    rt = kinect.Replay([str(CSV), str(DATA / "Ges01_wavehand.csv")], speed=20.0)
+    try:
+        deadline = time.monotonic() + 5
+        while rt.get_last_body_frame() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        data = rt.get_last_body_frame()
+    finally:
+        rt.close()
+    assert data is not None
+    data.bodies[1].joints[3].Position.x = float("nan")
+    _, bodies, _ = kinect.convert(data)
+    assert [b.id for b in bodies] == ["72057594037931101", "72057594037931102"]
+    assert bodies[1].state is not None and bodies[1].xyz is not None
+    assert bodies[1].state[3] == frame.N and bodies[1].xyz[3].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_kinect_without_windows_says_so() -> None:
+    if sys.platform == "win32":
+        pytest.skip("this machine may have the SDK")
+    result = CliRunner().invoke(cli, ["sensor", "kinect", "--host", "127.0.0.1", "--port", "1"])
+    assert result.exit_code != 0
+    assert "Windows" in result.output and "--replay" in result.output
+
+
+# ---- through real brokers, with a sensor account ----------------------------------------------
+
+@dataclass
+class Secured:
+    broker: BrokerProcess
+    users_file: Path
+
+    def mqtt(self, user: str = "cam", password: str = PASSWORD) -> config.Mqtt:
+        return config.Mqtt(host=self.broker.host, port=self.broker.port, username=user,
+                           password=password)
+
+
+def secured_broker(make: Callable[..., BrokerProcess], backend: str, work: Path,
+                   sensor: str = "k1", user: str = "cam", password: str = PASSWORD,
+                   **settings: object) -> Secured:
+    """A broker with a users file: sensor account ``user`` for ``sensor``, the daemon ``edge``."""
+    path = work / "users"
+    users.add(path, user, "sensor", sensor, password)
+    users.add(path, "edge", "daemon", "", "pw-daemon")
+    return Secured(make(backend, users_file=str(path), **settings), path)
+
+
+@pytest.fixture(params=["amqtt", pytest.param("mosquitto", marks=pytest.mark.mosquitto)])
+def secure(request: pytest.FixtureRequest, broker_factory: Callable[..., BrokerProcess],
+           tmp_path: Path) -> Secured:
+    return secured_broker(broker_factory, request.param, tmp_path)
+
+
+class Spy:
+    """A subscriber logged in as the daemon's account (it may read raw frames)."""
+
+    def __init__(self, b: BrokerProcess, keepalive: int = 15) -> None:
+        self.messages: queue.Queue[Any] = queue.Queue()
+        self.client = mqtt.client(config.Mqtt(host=b.host, port=b.port, username="edge",
+                                              password="pw-daemon"), "spy")
+        ready = threading.Event()
+        self.client.on_connect = lambda *_a: ready.set()
+        self.client.on_subscribe = lambda *_a: ready.set()
+        self.client.on_message = lambda _c, _u, m: self.messages.put(m)
+        self.client.connect(b.host, b.port, keepalive)
+        self.client.loop_start()
+        assert ready.wait(10), "spy not connected"
+        ready.clear()
+        self.client.subscribe("skeleton/raw/+")
+        assert ready.wait(10), "no SUBACK"
+
+    def expect(self, timeout: float) -> Any:
+        return self.messages.get(timeout=timeout)
+
+    def close(self) -> None:
+        self.client.disconnect()
+        self.client.loop_stop()
+
+
+@pytest.fixture
+def spy() -> Iterator[Callable[..., Spy]]:
+    made: list[Spy] = []
+
+    def make(b: BrokerProcess, **kw: Any) -> Spy:
+        made.append(Spy(b, **kw))
+        return made[-1]
+
+    yield make
+    for x in made:
+        x.close()
+
+
+def drain(sub: Spy, seconds: float, topic: str) -> Iterator[tuple[float, bytes]]:
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        try:
+            msg = sub.expect(left)
+        except queue.Empty:
+            return
+        if msg.topic == topic:
+            yield time.monotonic(), bytes(msg.payload)
+
+
+def test_kinect_publisher_keeps_the_skel1_contract(secure: Secured,
+                                                   spy: Callable[..., Spy]
+                                                   ) -> None:
+    """Every recorded frame arrives once, in order, as SKEL/1 with the SDK's data."""
+    sub = spy(secure.broker)
+    rt = kinect.Replay([str(CSV)], speed=4.0)
+    try:
+        stats = kinect.run(secure.mqtt(), "skeleton/raw/k1", rt, duration=8.0,
+                           wait=10.0, stop=rt.done)
+    finally:
+        rt.close()
+    got = [frame.parse(p) for _, p in drain(sub, 2.0, "skeleton/raw/k1")]
+    recorded = [frame.parse(r.payload) for r in importers.laban(CSV, delay=0.0)]
+    assert stats.sent == len(got) and stats.unacked == 0
+    assert len(got) >= 0.9 * len(recorded)  # a 4× replay may lose a frame to polling, no more
+    assert [f.seq for f in got] == list(range(1, len(got) + 1))
+    ticks0 = int(CSV.read_text().split(",", 1)[0]) * 1e-7
+    by_t = {round(f.t, 4): f for f in recorded}
+    for f in got:
+        assert f.extra["floor"] == "0.0000,0.9952,0.0980,1.1301" and f.topology == "kinect_v2"
+        assert len(f.bodies) == 1 and f.bodies[0].id == "72057594037931101"
+        ref = by_t[round(f.t - ticks0, 4)]  # the frame's own RelativeTime
+        assert ref.bodies[0].xyz is not None and f.bodies[0].xyz is not None
+        np.testing.assert_allclose(f.bodies[0].xyz, ref.bodies[0].xyz, atol=1e-4)  # float32
+        assert np.array_equal(f.bodies[0].state, ref.bodies[0].state)
+    assert np.all(np.diff([f.t for f in got]) > 0)
+
+
+def test_kinect_publisher_thins_to_rate(secure: Secured,
+                                        spy: Callable[..., Spy]) -> None:
+    sub = spy(secure.broker)
+    rt = kinect.Replay([str(CSV)], speed=2.0)  # 60 frames a second on the sensor clock: 2×30
+    try:
+        stats = kinect.run(secure.mqtt(), "skeleton/raw/k1", rt, rate=10.0, duration=2.0,
+                           wait=10.0)
+    finally:
+        rt.close()
+    ts = [frame.parse(p).t for _, p in drain(sub, 1.0, "skeleton/raw/k1")]
+    assert stats.thinned > 0 and len(ts) == stats.sent
+    # an absolute schedule: 10 a second on the sensor clock, a late frame (polling can miss
+    # one) does not shift the ones after it
+    assert np.diff(ts).min() > 0.05 and np.median(np.diff(ts)) == pytest.approx(0.1, abs=0.005)
+    assert (ts[-1] - ts[0]) / (len(ts) - 1) == pytest.approx(0.1, rel=0.05)
+
+
+def test_wrong_password_is_an_error_not_a_retry_loop(
+        tmp_path: Path, broker_factory: Callable[..., BrokerProcess]) -> None:
+    s = secured_broker(broker_factory, "amqtt", tmp_path)
+    rt = kinect.Replay([str(CSV)])
+    try:
+        with pytest.raises(Exception, match="refused"):
+            kinect.run(s.mqtt(password="wrong"), "skeleton/raw/k1", rt, duration=10.0, wait=10.0)
+    finally:
+        rt.close()
+
+
+def _cli_kinect(s: Secured, *args: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "edge", "--config", os.devnull, "sensor", "kinect", "--replay",
+         str(CSV), "--sensor", "k1", "--host", s.broker.host, "--port", str(s.broker.port),
+         "--user", "cam", "--password", PASSWORD, *args],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def test_kinect_command_survives_a_broker_restart(broker_factory: Callable[..., BrokerProcess],
+                                                  tmp_path: Path,
+                                                  spy: Callable[..., Spy]) -> None:
+    s = secured_broker(broker_factory, "amqtt", tmp_path)
+    proc = _cli_kinect(s, "--loop", "--duration", "30")
+    try:
+        sub = spy(s.broker)
+        before = [frame.parse(p) for _, p in drain(sub, 3.0, "skeleton/raw/k1")]
+        assert len(before) > 30, proc.stdout and proc.stdout.read1().decode()
+        sub.close()
+        s.broker.stop()
+        time.sleep(1.0)
+        s.broker.start()
+        sub2 = spy(s.broker)
+        after = [frame.parse(p) for _, p in drain(sub2, 12.0, "skeleton/raw/k1")]
+        assert len(after) > 30, "no frames after the broker came back"
+        assert after[0].seq > before[-1].seq and after[0].t > before[-1].t
+        # it came back as the sensor account: the daemon's rules still apply (its own topic)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=10)
+    assert proc.returncode == 0, out.decode()
+    assert "connects 2" in out.decode()
+
+
+def test_no_burst_of_stale_frames_after_a_stall(broker_factory: Callable[..., BrokerProcess],
+                                                tmp_path: Path,
+                                                spy: Callable[..., Spy]) -> None:
+    """The broker process is paused 1.5 s (SIGSTOP: a fault injected): ~45 frames come from
+    the sensor meanwhile. Afterwards the stream goes on with the newest frames at the sensor's
+    pace: at most the one frame in flight is old, none of the others are sent."""
+    s = secured_broker(broker_factory, "amqtt", tmp_path)
+    sub = spy(s.broker, keepalive=30)
+    rt = kinect.Replay([str(CSV)], loop=True)
+    stop = threading.Event()
+    result: list[publish.Stats] = []
+    th = threading.Thread(target=lambda: result.append(kinect.run(
+        s.mqtt(), "skeleton/raw/k1", rt, stop=stop, wait=10.0)), daemon=True)
+    th.start()
+    try:
+        warm = list(drain(sub, 2.0, "skeleton/raw/k1"))
+        assert len(warm) > 30
+        os.kill(s.broker.pid, signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(s.broker.pid, signal.SIGCONT)
+        after = list(drain(sub, 2.0, "skeleton/raw/k1"))
+    finally:
+        if s.broker.proc is not None and s.broker.proc.poll() is None:
+            os.kill(s.broker.pid, signal.SIGCONT)
+        stop.set()
+        th.join(10)
+        rt.close()
+    assert after, "nothing after the stall"
+    t_first = after[0][0]
+    burst = [a for a, _ in after if a - t_first < 0.02]  # back to back: 30 Hz is 33 ms apart
+    assert len(burst) <= 2, f"{len(burst)} frames within 20 ms after the stall"
+    frames = [frame.parse(p) for _, p in after]
+    # the sensor-clock gap across the stall: the frames captured during it were never sent
+    gaps = np.diff([frame.parse(warm[-1][1]).t] + [f.t for f in frames])
+    assert gaps.max() > 1.0, "frames captured during the stall were sent late"
+    assert result and result[0].replaced > 20
