@@ -25,8 +25,9 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import config, mqtt, sensor, supervise
+from edge import config, mqtt, supervise
 from edge.core import frame
+from edge.sensors import standin as sensor
 
 HZ = os.sysconf("SC_CLK_TCK")
 SEQ = re.compile(rb"seq=(\d+)")

@@ -38,10 +38,11 @@ from conftest import BACKENDS, HOST, BrokerProcess
 from paho.mqtt.enums import CallbackAPIVersion
 from test_daemon import start_daemon
 
-from edge import atomic, config, sensor
+from edge import atomic, config
 from edge.cli import cli
 from edge.core import frame, recording
 from edge.errors import FrameError, RecordingError
+from edge.sensors import standin as sensor
 
 GAP = 0.25  # s: frames closer than this are back to back (60 Hz: 0.017 s)
 ROOT = Path(__file__).resolve().parent.parent
