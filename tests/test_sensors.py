@@ -153,6 +153,40 @@ def test_thinner_keeps_every_frame_or_the_rate() -> None:
     assert th.accept(0.0) and th.accept(5.0) and not th.accept(5.03) and th.accept(5.1)
 
 
+def test_a_camera_gives_its_newest_frame_never_a_queued_one() -> None:
+    """``webcam._newest`` with a camera delivering 200 frames a second and a consumer taking
+    one every 20 ms: each frame it takes is the newest, none twice, none old."""
+    pytest.importorskip("cv2")
+    from edge.sensors import webcam
+
+    class Camera:  # the two calls _newest makes on a cv2.VideoCapture
+        def __init__(self) -> None:
+            self.n = 0
+
+        def set(self, _prop: int, _value: float) -> bool:
+            return True
+
+        def read(self) -> tuple[bool, np.ndarray]:
+            time.sleep(0.005)
+            self.n += 1
+            return self.n <= 250, np.full((2, 2, 3), self.n, dtype=np.uint8)
+
+    cam, stop = Camera(), threading.Event()
+    got: list[tuple[float, int, int]] = []
+
+    def consume() -> None:
+        for item in webcam._newest(cam, 0, stop):
+            got.append((item.t, int(item.bgr[0, 0, 0]), cam.n))
+            time.sleep(0.02)
+
+    with pytest.raises(Exception, match="stopped delivering"):
+        consume()
+    ids = [g[1] for g in got]
+    assert len(set(ids)) == len(ids) and np.all(np.diff([g[0] for g in got]) > 0)
+    assert 5 < len(got) < 125  # skipped most: far fewer than 250
+    assert all(n - i <= 2 for _, i, n in got)  # the newest when taken
+
+
 # ---- the Kinect reader against its stand-in ---------------------------------------------------
 
 def test_replay_looks_like_pykinect2_and_converts_to_skel1() -> None:

@@ -58,10 +58,10 @@ def capture(device: int | None = None, video: str | None = None, loop: bool = Fa
             stop: threading.Event | None = None, realtime: bool = True) -> Iterator[Captured]:
     """Images from a camera (``device``) or a file (``video``), newest first when behind.
 
-    A camera's frame is stamped when ``read`` returns it (its driver buffer is set to one frame,
-    so it is the newest). A video plays at its own frame rate from the first ``next``: frame k
-    is due at start + k/fps and stamped with that instant; frames already a period late are
-    skipped. ``realtime=False`` reads a video as fast as the consumer takes it (offline use;
+    A camera's frame is stamped when ``read`` returns it; a thread keeps reading so the one
+    taken is always the newest (``_newest``). A video plays at its own frame rate from the
+    first ``next``: frame k is due at start + k/fps and stamped with that instant; frames
+    already a period late are skipped. ``realtime=False`` reads a video as fast as the consumer takes it (offline use;
     stamps are still start + k/fps).
     """
     cv2 = _cv2()
@@ -74,12 +74,7 @@ def capture(device: int | None = None, video: str | None = None, loop: bool = Fa
         raise EdgeError(f"cannot open {what} with OpenCV")
     try:
         if video is None:
-            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
-            while not stop.is_set():
-                ok, img = cap.read()
-                if not ok:
-                    raise EdgeError(f"camera {device} stopped delivering frames")
-                yield Captured(time.monotonic(), img)
+            yield from _newest(cap, device, stop)
             return
         fps = cap.get(cv2.CAP_PROP_FPS)
         fps = fps if 1.0 <= fps <= 240.0 else 30.0
@@ -110,6 +105,45 @@ def capture(device: int | None = None, video: str | None = None, loop: bool = Fa
             k += 1
     finally:
         cap.release()
+
+
+def _newest(cap: Any, device: int | None, stop: threading.Event) -> Iterator[Captured]:
+    """A camera's frames, newest only: a thread reads every frame the driver delivers (so
+    none waits in its buffer) and keeps the last; the consumer takes whichever is newest when
+    it is ready for one, and never the same one twice."""
+    cv2 = _cv2()
+    cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+    cond = threading.Condition()
+    slot: list[Captured | None] = [None]
+    failed: list[str] = []
+    done = threading.Event()
+
+    def grab() -> None:
+        while not stop.is_set() and not done.is_set():
+            ok, img = cap.read()
+            with cond:
+                if not ok:
+                    failed.append(f"camera {device} stopped delivering frames")
+                    cond.notify_all()
+                    return
+                slot[0] = Captured(time.monotonic(), img)
+                cond.notify_all()
+
+    reader = threading.Thread(target=grab, name="camera-grab", daemon=True)
+    reader.start()
+    try:
+        while not stop.is_set():
+            with cond:
+                while slot[0] is None and not failed and not stop.is_set():
+                    cond.wait(0.1)
+                if failed:
+                    raise EdgeError(failed[0])
+                item, slot[0] = slot[0], None
+            if item is not None:
+                yield item
+    finally:
+        done.set()
+        reader.join(2.0)
 
 
 class Estimator:
