@@ -61,8 +61,8 @@ def capture(device: int | None = None, video: str | None = None, loop: bool = Fa
     A camera's frame is stamped when ``read`` returns it; a thread keeps reading so the one
     taken is always the newest (``_newest``). A video plays at its own frame rate from the
     first ``next``: frame k is due at start + k/fps and stamped with that instant; frames
-    already a period late are skipped. ``realtime=False`` reads a video as fast as the consumer takes it (offline use;
-    stamps are still start + k/fps).
+    already a period late are skipped. ``realtime=False`` reads a video as fast as the
+    consumer takes it (offline use; stamps are still start + k/fps).
     """
     cv2 = _cv2()
     stop = stop or threading.Event()
