@@ -443,3 +443,43 @@ def test_no_burst_of_stale_frames_after_a_stall(broker_factory: Callable[..., Br
     gaps = np.diff([frame.parse(warm[-1][1]).t] + [f.t for f in frames])
     assert gaps.max() > 1.0, "frames captured during the stall were sent late"
     assert result and result[0].replaced > 20
+
+
+def test_a_sensor_stall_sends_the_newest_frame_not_the_backlog(
+        broker_factory: Callable[..., BrokerProcess], tmp_path: Path,
+        spy: Callable[..., Spy]) -> None:
+    """The runtime holds its frames for 1 s (a USB stall) and then delivers the ~30 due ones
+    at once: the reader publishes the newest of them, not all of them."""
+    s = secured_broker(broker_factory, "amqtt", tmp_path)
+    sub = spy(s.broker)
+    rt = kinect.Replay([str(CSV)], loop=True)
+    stop = threading.Event()
+    th = threading.Thread(target=kinect.run, args=(s.mqtt(), "skeleton/raw/k1", rt),
+                          kwargs={"stop": stop, "wait": 10.0}, daemon=True)
+    th.start()
+    try:
+        warm = list(drain(sub, 1.5, "skeleton/raw/k1"))
+        rt.pause(1.0)
+        after = list(drain(sub, 2.5, "skeleton/raw/k1"))
+    finally:
+        stop.set()
+        th.join(10)
+        rt.close()
+    assert len(warm) > 20 and after
+    ts = [frame.parse(p).t for _, p in warm + after]
+    gaps = np.diff(ts)
+    assert gaps.max() > 0.9  # the frames held during the stall were skipped
+    assert len(after) < 2.5 * 30 - 20  # not the backlog on top of the 2.5 s of frames
+
+
+def test_default_sensor_name_is_the_host_name_as_a_valid_account_sensor(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from edge.cli import sensor as sensor_cli
+
+    monkeypatch.setattr("socket.gethostname", lambda: "Lab PC#2.example.org")
+    assert sensor_cli._default_sensor() == "Lab-PC-2"
+    users.check("cam", "sensor", sensor_cli._default_sensor())  # an account may name it
+    result = CliRunner().invoke(cli, ["sensor", "webcam", "--help"])
+    assert result.exit_code == 0 and "skeleton/raw/<sensor>" in result.output
+    result = CliRunner().invoke(cli, ["sensor", "webcam", "--device", "0", "--video", str(CSV)])
+    assert result.exit_code == 2 and "not both" in result.output
