@@ -2,8 +2,8 @@
 
 The video is made in the test from scikit-image's ``astronaut`` picture, scaled and shifted
 frame by frame (tests/sensor_video.py). Its frames go through the estimator into SKEL/1, which
-``edge clean`` corrects; the command itself plays the video to a real broker with a sensor
-account, where a live daemon corrects it at 60 Hz; and it survives a broker restart. The
+``edge clean`` corrects; the command itself plays the video to ``edge run`` (broker and daemon)
+with a sensor account, which corrects it at 60 Hz; and it survives a broker restart. The
 astronaut holds a helmet in front of her left forearm and the picture ends above her waist, so
 her left elbow is partly hidden (inferred) and her legs are MediaPipe's guesses.
 
@@ -13,19 +13,20 @@ CI here it is installed (the test extra) and these run.
 
 from __future__ import annotations
 
+import os
 import queue
 import signal
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import BrokerProcess, PahoClient
-from test_daemon import start_daemon
+from conftest import BrokerProcess, PahoClient, free_port, mqtt_handshake
 from test_sensors import Spy, secured_broker
 
 pytest.importorskip("mediapipe", reason="mediapipe 0.10.14 has no wheel here")
@@ -169,31 +170,57 @@ def _while_running(sub: PahoClient | Spy, proc: subprocess.Popen[bytes], topic: 
                 return
 
 
-def test_webcam_command_to_a_live_daemon_at_60_hz(
-        broker_factory: Callable[..., BrokerProcess], tmp_path: Path, video: Path,
-        mqtt_client: Callable[..., PahoClient]) -> None:
-    """The check of issue 18: the corrected stream of sensor ``bench`` at 60 Hz, one body,
-    shoulders, elbows and head tracked."""
-    s = secured_broker(broker_factory, "amqtt", tmp_path, sensor="bench", user="bench",
-                       password=PASSWORD)
-    daemon = start_daemon(s.broker, tmp_path,
-                          '[mqtt]\nusername = "edge"\npassword = "pw-daemon"\n')
-    sub = mqtt_client(s.broker)  # anonymous: may read the corrected stream
-    sub.subscribe("skeleton/corrected/bench")
-    proc = _command(s.broker, video)
+@dataclass
+class _Run:
+    host: str
+    port: int
+
+
+def test_webcam_command_to_edge_run_at_60_hz(tmp_path: Path, video: Path,
+                                             mqtt_client: Callable[..., PahoClient]) -> None:
+    """The check of issue 18: ``edge run`` with a sensor account ``bench``; the corrected stream
+    of sensor ``bench`` at 60 Hz, one body, shoulders, elbows and head tracked."""
+    from edge import users
+
+    users.add(tmp_path / "users", "bench", "sensor", "bench", PASSWORD)
+    users.add(tmp_path / "users", "edge", "daemon", "", "pw-daemon")
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[http]\nenabled = false\n[broker]\nusers_file = "{tmp_path / "users"}"\n'
+                   '[mqtt]\nusername = "edge"\npassword = "pw-daemon"\n'
+                   "[daemon]\nstatus_interval = 0.5\n")
+    port = free_port()
+    log = tmp_path / "run.log"
+    with open(log, "wb") as fh:
+        appliance = subprocess.Popen(
+            [sys.executable, "-m", "edge", "--config", str(cfg), "run", "--host", "127.0.0.1",
+             "--port", str(port), "--ws-port", "0"],
+            stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+            start_new_session=True)
+    proc = None
     try:
+        deadline = time.monotonic() + 20
+        while not mqtt_handshake("127.0.0.1", port) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        sub = mqtt_client(_Run("127.0.0.1", port))  # anonymous: may read the corrected stream
+        sub.subscribe("skeleton/corrected/bench")
+        proc = _command(_Run("127.0.0.1", port), video)
         got = list(_while_running(sub, proc, "skeleton/corrected/bench"))
         out, _ = proc.communicate(timeout=30)
     finally:
-        if proc.poll() is None:
+        if proc is not None and proc.poll() is None:
             proc.kill()
-        daemon.stop()
+        appliance.send_signal(signal.SIGTERM)
+        try:
+            appliance.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(appliance.pid, signal.SIGKILL)
+            appliance.wait()
     text = out.decode()
     assert proc.returncode == 0, text
     assert "fps" in text and "capture → publish" in text
     frames = [(a, frame.parse(p)) for a, p in got]
     live = [(a, f) for a, f in frames if f.bodies and not f.bodies[0].lost]
-    assert len(live) > 100, daemon.log()
+    assert len(live) > 100, log.read_text(errors="replace")
     arrivals = np.array([a for a, _ in live])
     middle = arrivals[(arrivals > arrivals[0] + 0.5) & (arrivals < arrivals[-1] - 0.5)]
     rate = (len(middle) - 1) / (middle[-1] - middle[0])
