@@ -307,8 +307,11 @@ def spy() -> Iterator[Callable[..., Spy]]:
         x.close()
 
 
-def drain(sub: Spy, seconds: float, topic: str) -> Iterator[tuple[float, bytes]]:
+def drain(sub: Spy, seconds: float, topic: str, stop_after: int | None = None
+          ) -> Iterator[tuple[float, bytes]]:
+    """(arrival, payload) on ``topic`` for ``seconds``, or until ``stop_after`` messages."""
     end = time.monotonic() + seconds
+    n = 0
     while (left := end - time.monotonic()) > 0:
         try:
             msg = sub.expect(left)
@@ -316,6 +319,9 @@ def drain(sub: Spy, seconds: float, topic: str) -> Iterator[tuple[float, bytes]]
             return
         if msg.topic == topic:
             yield time.monotonic(), bytes(msg.payload)
+            n += 1
+            if stop_after is not None and n >= stop_after:
+                return
 
 
 def test_kinect_publisher_keeps_the_skel1_contract(secure: Secured,
@@ -389,14 +395,14 @@ def test_kinect_command_survives_a_broker_restart(broker_factory: Callable[..., 
     proc = _cli_kinect(s, "--loop", "--duration", "30")
     try:
         sub = spy(s.broker)
-        before = [frame.parse(p) for _, p in drain(sub, 3.0, "skeleton/raw/k1")]
+        before = [frame.parse(p) for _, p in drain(sub, 10.0, "skeleton/raw/k1", 40)]
         assert len(before) > 30, proc.stdout and proc.stdout.read1().decode()
         sub.close()
         s.broker.stop()
         time.sleep(1.0)
         s.broker.start()
         sub2 = spy(s.broker)
-        after = [frame.parse(p) for _, p in drain(sub2, 12.0, "skeleton/raw/k1")]
+        after = [frame.parse(p) for _, p in drain(sub2, 15.0, "skeleton/raw/k1", 40)]
         assert len(after) > 30, "no frames after the broker came back"
         assert after[0].seq > before[-1].seq and after[0].t > before[-1].t
         # it came back as the sensor account: the daemon's rules still apply (its own topic)

@@ -110,7 +110,7 @@ class Publisher:
         self._closing = False
         self._seq = 0
         self.client = mqtt.client(cfg, "sensor")
-        self.client.reconnect_delay_set(min_delay=1, max_delay=8)
+        self.client.reconnect_delay_set(min_delay=1, max_delay=4)
         self.client.on_connect = self._on_connect
         self.client.on_disconnect = self._on_disconnect
         self._sender = threading.Thread(target=self._send_loop, name="sensor-send", daemon=True)
