@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from edge import config, importers
-from edge.core import frame, topology
+from edge.core import frame
 from edge.errors import EdgeError
 from edge.sensors.publish import Publisher, Stats
 
@@ -284,7 +284,3 @@ class Replay:
         self._closed.set()
         self._thread.join(2.0)
 
-
-def joint_names() -> tuple[str, ...]:
-    """The JointType order the SDK uses, as SKEL/1 names."""
-    return topology.get("kinect_v2").joints

@@ -98,15 +98,18 @@ class Publisher:
     """Publishes the newest offered frame on ``topic``; ``with Publisher(...) as p:``."""
 
     def __init__(self, cfg: config.Mqtt, topic: str, rate: float | None = None,
-                 clock: Callable[[], float] = time.monotonic, ack_timeout: float = 5.0) -> None:
+                 clock: Callable[[], float] = time.monotonic, ack_timeout: float = 5.0,
+                 report_every: float = 30.0) -> None:
         self.cfg, self.topic, self.clock = cfg, topic, clock
-        self.ack_timeout = ack_timeout
+        self.ack_timeout, self.report_every = ack_timeout, report_every
+        self._closed = threading.Event()
         self.stats = Stats()
         self.thinner = Thinner(rate)
         self.connected = threading.Event()
         self.failed: EdgeError | None = None
         self._cond = threading.Condition()
         self._slot: _Pending | None = None
+        self._inflight = False  # a frame sent and not yet acknowledged
         self._closing = False
         self._seq = 0
         self.client = mqtt.client(cfg, "sensor")
@@ -129,6 +132,16 @@ class Publisher:
         self.client.connect_async(self.cfg.host, self.cfg.port, keepalive=self.cfg.keepalive)
         self.client.loop_start()
         self._sender.start()
+        if self.report_every > 0:
+            threading.Thread(target=self._report, name="sensor-report", daemon=True).start()
+
+    def _report(self) -> None:
+        """Log the stats every ``report_every`` s while frames go out."""
+        last = -1
+        while not self._closed.wait(self.report_every):
+            if self.stats.sent != last:
+                log.info("%s", self.stats.summary())
+                last = self.stats.sent
 
     def wait_connected(self, timeout: float) -> bool:
         """True once connected; raises the refusal when the broker refused the account."""
@@ -144,10 +157,12 @@ class Publisher:
         """Send what is pending (at most ``drain`` s), then disconnect."""
         end = time.monotonic() + drain
         with self._cond:
-            while self._slot is not None and self.connected.is_set() and time.monotonic() < end:
+            while ((self._slot is not None or self._inflight) and self.connected.is_set()
+                   and time.monotonic() < end):
                 self._cond.wait(0.05)
             self._closing = True
             self._cond.notify_all()
+        self._closed.set()
         if self._sender.is_alive():
             self._sender.join(2.0)
         self.client.disconnect()
@@ -210,12 +225,14 @@ class Publisher:
                 if self._slot is None:
                     return
                 item, self._slot = self._slot, None
+                self._inflight = True
                 self._cond.notify_all()
             self._seq += 1
             payload = frame.serialize(frame.Frame(self._seq, item.t, item.bodies, item.extra))
             info = self.client.publish(self.topic, payload, qos=1)
             now = self.clock()
             if info.rc != paho.MQTT_ERR_SUCCESS:
+                self._settled()
                 continue  # not connected: the frame is gone, the next one goes after reconnect
             st = self.stats
             st.sent += 1
@@ -237,15 +254,9 @@ class Publisher:
                     st.unacked += 1
                     log.warning("no PUBACK within %g s: the broker or the network stalls",
                                 self.ack_timeout)
+            self._settled()
 
-
-def report_every(pub: Publisher, seconds: float, stop: threading.Event) -> threading.Thread:
-    """A thread logging ``pub.stats.summary()`` every ``seconds`` until ``stop``."""
-
-    def loop() -> None:
-        while not stop.wait(seconds):
-            log.info("%s", pub.stats.summary())
-
-    t = threading.Thread(target=loop, name="sensor-report", daemon=True)
-    t.start()
-    return t
+    def _settled(self) -> None:
+        with self._cond:
+            self._inflight = False
+            self._cond.notify_all()
