@@ -232,6 +232,57 @@ def test_convert_reads_two_bodies_and_drops_non_finite_joints() -> None:
     assert bodies[1].state[3] == frame.N and bodies[1].xyz[3].tolist() == [0.0, 0.0, 0.0]
 
 
+# Lines of pykinect2 0.1.0 (MIT, Microsoft) that fail on today's Python, NumPy and comtypes,
+# as they stand in its PyKinectV2.py and PyKinectRuntime.py
+V2_010 = """assert sizeof(tagSTATSTG) == 72, sizeof(tagSTATSTG)
+from comtypes import _check_version; _check_version('')
+"""
+RUNTIME_010 = """import ctypes, time, numpy
+class PyKinectRuntime(object):
+    def __init__(self, frame_source_types):
+        self._PyObject_AsWriteBuffer = ctypes.pythonapi.PyObject_AsWriteBuffer
+        start_clock = time.clock()
+    def get_last_body_frame(self):
+        if self._body_frame_bodies is not None:
+                _last_body_frame_access = time.clock()
+                return self._body_frame_bodies.copy()
+class KinectBodyFrameData(object):
+    def __init__(self, bodyFrame, body_frame_data, max_body_count):
+        if bodyFrame is not None:
+            self.floor_clip_plane = bodyFrame.FloorClipPlane
+
+            self.bodies = numpy.ndarray((max_body_count), dtype=numpy.object)
+    def copy(self):
+        res = KinectBodyFrameData(None, None, 0)
+        res.floor_clip_plane = self.floor_clip_plane
+        res.bodies = numpy.copy(self.bodies)
+        return res
+"""
+
+
+def test_pykinect2_010_is_patched_for_current_python() -> None:
+    v2, applied = kinect.patch_source("pykinect2.PyKinectV2", V2_010)
+    assert len(applied) == 2 and "in (72, 80)" in v2 and "_check_version" not in v2
+    rt, applied = kinect.patch_source("pykinect2.PyKinectRuntime", RUNTIME_010)
+    assert len(applied) == len(kinect.PATCHES["pykinect2.PyKinectRuntime"])
+    compile(rt, "PyKinectRuntime.py", "exec")
+    for gone in ("time.clock()", "numpy.object", "pythonapi.PyObject_AsWriteBuffer"):
+        assert gone not in rt
+    assert "self._last_body_frame_access = time.perf_counter()" in rt
+    assert "self.relative_time = bodyFrame.RelativeTime" in rt
+    assert "res.relative_time = getattr(self, 'relative_time', None)" in rt
+    # the module runs: a runtime object without the SDK behind it
+    ns: dict[str, object] = {}
+    exec(compile(rt, "PyKinectRuntime.py", "exec"), ns)
+    data = ns["KinectBodyFrameData"](type("F", (), {"FloorClipPlane": 1, "RelativeTime": 7})(),
+                                     None, 0)
+    assert data.relative_time == 7 and data.copy().relative_time == 7
+    # code that already has a fix is left alone: patching twice changes nothing more
+    again, applied = kinect.patch_source("pykinect2.PyKinectRuntime",
+                                         rt.split("\n", 3)[3])
+    assert again.count("relative_time =") == 2 and len(applied) == 0
+
+
 def test_kinect_without_windows_says_so() -> None:
     if sys.platform == "win32":
         pytest.skip("this machine may have the SDK")

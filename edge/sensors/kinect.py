@@ -9,10 +9,11 @@ The reader polls pykinect2's ``PyKinectRuntime(FrameSourceTypes_Body)``: when
 SDK's tracking states (0/1/2 = N/I/T, the same codes), and ``floor=x,y,z,w`` (the floor clip
 plane: floor height and tilt; all zero while the SDK sees no floor) in the header.
 
-pykinect2 0.1.0 (its last release) predates Python 3.8 and NumPy 1.24 and fails on them; ``load``
-applies the published fixes before importing it (see ``_compat``). Its ``get_last_body_frame``
-does not record the access, so ``has_new_body_frame`` stays true; the reader also skips a frame
-it has already sent (same RelativeTime, or the same body objects when the release has none).
+pykinect2 0.1.0 (its last release, 2015) no longer imports on current Python, NumPy and
+comtypes; ``load`` imports it from its source with the fixes its users apply by hand
+(``PATCHES``), which also make ``has_new_body_frame`` work and keep the frame's RelativeTime.
+The reader skips a frame it has already sent all the same (same RelativeTime, or the same body
+objects when there is none).
 
 The SDK cannot run on this project's machines (Windows, USB 3 and the sensor are needed):
 ``Replay`` is a stand-in for the runtime object with the same attributes, fed by a recorded
@@ -24,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import importlib.util
 import logging
+import re
 import sys
 import threading
 import time
@@ -47,32 +49,73 @@ TICKS = 1e-7  # s per RelativeTime tick (a TimeSpan: 100 ns)
 
 # ---- pykinect2 on today's Python --------------------------------------------------------------
 
-def _compat() -> None:
-    """Make pykinect2 0.1.0 importable: ``time.clock`` (removed in Python 3.8) and
-    ``numpy.object`` (removed in NumPy 1.24), both used by PyKinectRuntime."""
-    if not hasattr(time, "clock"):
-        time.clock = time.perf_counter  # type: ignore[attr-defined]
-    if "object" not in np.__dict__:
-        np.object = object  # type: ignore[attr-defined]
+# (pattern, replacement) per module: the fixes pykinect2's users apply by hand (its issues #37,
+# #88, #110), made on the source text at import; the installed files are left as they are.
+PATCHES: dict[str, list[tuple[str, str]]] = {
+    "pykinect2.PyKinectV2": [
+        # a 32-bit structure size asserted; 64-bit Python has 80
+        (r"assert sizeof\(tagSTATSTG\) == 72, sizeof\(tagSTATSTG\)",
+         "assert sizeof(tagSTATSTG) in (72, 80), sizeof(tagSTATSTG)"),
+        # comtypes after 1.1.4 refuses the generated module's version check
+        (r"from comtypes import _check_version; _check_version\(''\)",
+         "pass  # edge: comtypes' version check of generated code dropped"),
+    ],
+    "pykinect2.PyKinectRuntime": [
+        (r"\btime\.clock\(\)", "time.perf_counter()"),  # removed in Python 3.8
+        (r"\bnumpy\.object\b", "object"),  # removed in NumPy 1.24
+        # removed from the C API in Python 3.10; only colour surfaces (unused here) need it
+        (r"ctypes\.pythonapi\.PyObject_AsWriteBuffer", "_EdgeNoWriteBuffer()"),
+        # 0.1.0 sets a local instead of the attribute, so has_new_body_frame stays true
+        (r"(?m)^(\s+)_last_body_frame_access = ", r"\1self._last_body_frame_access = "),
+        # 0.1.0 drops the frame's RelativeTime; later code keeps it
+        (r"(?m)^(\s+)self\.floor_clip_plane = bodyFrame\.FloorClipPlane\n"
+         r"(?!\s*self\.relative_time)",
+         r"\1self.floor_clip_plane = bodyFrame.FloorClipPlane\n\1self.relative_time = "
+         r"bodyFrame.RelativeTime\n"),
+        (r"(?m)^(\s+)res\.floor_clip_plane = self\.floor_clip_plane\n(?!\s*res\.relative_time)",
+         r"\1res.floor_clip_plane = self.floor_clip_plane\n\1res.relative_time = "
+         r"getattr(self, 'relative_time', None)\n"),
+    ],
+}
+
+_PRELUDE = {
+    "pykinect2.PyKinectRuntime": (
+        "class _EdgeNoWriteBuffer:  # edge: stands in for PyObject_AsWriteBuffer\n"
+        "    def __call__(self, *_a):\n"
+        "        raise NotImplementedError('PyObject_AsWriteBuffer is gone since Python 3.10')\n"
+    ),
+}
 
 
-def _load_v2() -> None:
-    """Import ``pykinect2.PyKinectV2`` with its 32-bit-only ``sizeof(tagSTATSTG) == 72``
-    assertion corrected for 64-bit Python (80), the fix its users apply by hand."""
-    if "pykinect2.PyKinectV2" in sys.modules:
-        return
-    spec = importlib.util.find_spec("pykinect2.PyKinectV2")
-    if spec is None or spec.origin is None or spec.loader is None:
-        raise EdgeError("pykinect2 is not installed: pip install 'edge[kinect]' (Windows)")
+def patch_source(name: str, text: str) -> tuple[str, list[str]]:
+    """``text`` of pykinect2 module ``name`` with ``PATCHES`` applied, and the patterns that
+    matched (a release that already has a fix just does not match it)."""
+    applied = []
+    for pattern, repl in PATCHES.get(name, []):
+        text, n = re.subn(pattern, repl, text)
+        if n:
+            applied.append(pattern)
+    return _PRELUDE.get(name, "") + text, applied
+
+
+def _import_patched(name: str) -> Any:
+    """Import pykinect2 module ``name`` from its patched source (once)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.origin is None:
+        raise ImportError(f"{name} not found")
     with open(spec.origin, encoding="utf-8") as fh:
-        source = fh.read()
-    size = ctypes.sizeof(ctypes.c_void_p)
-    source = source.replace("assert sizeof(tagSTATSTG) == 72, sizeof(tagSTATSTG)",
-                            f"assert sizeof(tagSTATSTG) == {72 if size == 4 else 80}, "
-                            "sizeof(tagSTATSTG)")
+        source, applied = patch_source(name, fh.read())
+    log.debug("%s: %d compatibility fixes applied", name, len(applied))
     module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    exec(compile(source, spec.origin, "exec"), module.__dict__)
+    sys.modules[name] = module
+    try:
+        exec(compile(source, spec.origin, "exec"), module.__dict__)  # its own code, patched
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
 
 
 def load() -> Any:
@@ -81,14 +124,13 @@ def load() -> Any:
     if sys.platform != "win32":
         raise EdgeError("edge sensor kinect needs Windows and the Kinect for Windows SDK 2.0 "
                         "(docs/sensors.md); --replay FILE plays a recording instead")
-    _compat()
     try:
-        _load_v2()
-        from pykinect2 import PyKinectRuntime
+        _import_patched("pykinect2.PyKinectV2")
+        runtime = _import_patched("pykinect2.PyKinectRuntime")
     except ImportError as exc:
         raise EdgeError(f"cannot import pykinect2 ({exc}): pip install 'edge[kinect]'") from None
     try:
-        return PyKinectRuntime.PyKinectRuntime(FRAME_SOURCE_BODY)
+        return runtime.PyKinectRuntime(FRAME_SOURCE_BODY)
     except OSError as exc:  # kinect20.dll missing: the SDK is not installed
         raise EdgeError(f"cannot open the Kinect ({exc}): is the Kinect for Windows SDK 2.0 "
                         "installed and the sensor plugged into USB 3?") from None
