@@ -255,3 +255,23 @@ def test_webcam_command_survives_a_broker_restart(
         out, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, out.decode()
     assert "connects 2" in out.decode()
+
+
+def test_nobody_in_view_gives_empty_frames_and_a_new_id_after_a_loss(tmp_path: Path) -> None:
+    import cv2
+
+    path = tmp_path / "empty.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (320, 240))
+    for _ in range(10):
+        w.write(np.full((240, 320, 3), 128, dtype=np.uint8))
+    w.release()
+    est = webcam.Estimator()
+    try:
+        got = [b for _, b in webcam.frames(webcam.capture(video=str(path), realtime=False), est)]
+    finally:
+        est.close()
+    assert len(got) == 10 and all(b == () for b in got)
+    tr = webcam.Tracker()
+    body = (np.zeros((25, 3)), np.full(25, frame.T, dtype=np.int8))
+    ids = [tuple(b.id for b in tr.bodies(x)) for x in (body, body, None, None, body)]
+    assert ids == [("1",), ("1",), (), (), ("2",)]
