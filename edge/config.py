@@ -142,6 +142,17 @@ class Http:
 
 
 @dataclass(frozen=True)
+class Fusion:
+    """Several sensors fused into one skeleton per person (docs/fusion.md)."""
+
+    enabled: bool = _f(True, "fuse when two or more sensors see the same people")
+    sensors: tuple[str, ...] = _f((), "which sensors; empty: all")
+    reference: str = _f("", "whose camera space the fused stream uses; empty: the first in "
+                        "sensors, else the first to appear (alphabetical)")
+    name: str = _f("fused", "the fused stream goes to <corrected_prefix>/<name>")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one instance is passed down, never a global."""
 
@@ -150,6 +161,7 @@ class Config:
     daemon: Daemon = field(default_factory=Daemon)
     pipeline: Pipeline = field(default_factory=Pipeline)
     http: Http = field(default_factory=Http)
+    fusion: Fusion = field(default_factory=Fusion)
 
 
 # ``edge tune --preset``: pipeline settings measured by ``edge eval`` (docs/quality.md).
@@ -167,6 +179,8 @@ SECTIONS = {f.name: typing.get_type_hints(Config)[f.name] for f in dataclasses.f
 
 def _accepts(f: dataclasses.Field[Any], kind: type) -> str:
     md = f.metadata
+    if typing.get_origin(kind) is tuple:
+        return "a list of strings"
     if md["choices"]:
         return "one of " + ", ".join(repr(c) for c in md["choices"])
     if kind is bool:
@@ -179,6 +193,12 @@ def _accepts(f: dataclasses.Field[Any], kind: type) -> str:
 def _coerce(key: str, f: dataclasses.Field[Any], kind: type, value: Any) -> Any:
     """Check one value against its field; strings (from the CLI) are parsed first."""
     given = value
+    if typing.get_origin(kind) is tuple:  # a list of names; from the CLI, comma-separated
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(f"{key} = {given!r}: expected {_accepts(f, kind)}")
+        return tuple(value)
     if isinstance(value, str) and kind is not str:
         text = value.strip().lower()
         try:
@@ -272,6 +292,8 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return repr(value)
 
 

@@ -4,6 +4,10 @@ Raw records (topic ``<raw_prefix>/<sensor>``) are pushed into one SensorPipeline
 their recorded arrival time; each sensor ticks on its own grid ``anchor + k/rate`` (anchor = its
 first arrival), exactly as the daemon ticks on its monotonic clock. A tick at time τ includes
 every frame that arrived at or before τ.
+
+With ``[fusion]`` on and two or more sensors, every accepted raw frame of a fused sensor also
+goes to one ``fuse.Fusion``, whose stream ``<corrected_prefix>/<fusion.name>`` ticks on its own
+grid (anchored at its first frame) exactly as the daemon's does.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from edge import config
-from edge.core import frame, topology
+from edge.core import frame, fuse, topology
 from edge.core.pipeline import SensorPipeline
 from edge.core.recording import Record
 from edge.core.topology import Topology
@@ -70,6 +74,7 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
     rate = pc.rate
     sensors: dict[str, Sensor] = {}
     raw = sorted(records, key=lambda r: r.t)
+    fusion = fuse.Fusion(cfg) if cfg.fusion.enabled and make is None else None
 
     def emit_until(limit: float, inclusive: bool) -> Iterator[Record]:
         for name, s in sorted(sensors.items()):
@@ -106,5 +111,10 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
         reason = s.pipe.push(fr, rec.t)
         if reason:
             stats.dropped[reason] += 1
+        elif fusion is not None and fusion.wants(name):
+            fusion.push(name, fr, rec.t)
+            fname = cfg.fusion.name
+            if fusion.active and fname not in sensors:
+                sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, rec.t)
     end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
     yield from emit_until(end, inclusive=True)

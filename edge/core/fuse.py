@@ -1,0 +1,516 @@
+"""Several sensors, one skeleton per person: calibration, association and fusion (docs/fusion.md).
+
+``Fusion.push(sensor, frame, arrival)`` takes every raw frame of the fused sensors (after the
+sensor's own pipeline accepted it); ``tick(now)`` returns the fused stream's frame, 60 Hz, in the
+reference sensor's camera space, once two or more sensors have been seen.
+
+* **Time.** Sensors have unrelated clocks. Each sensor's offset (arrival − capture, the smallest
+  delay seen, following a slow drift) puts its captures on the receiver's clock; fused frames are
+  stamped on the reference sensor's clock (``t + offset − offset_ref``).
+* **Calibration.** A non-reference sensor's frames are paired with the reference's frames around
+  the same instant (interpolated) and fed to its ``calibrate.Calibration``; it is fused once its
+  pose is usable.
+* **Association.** Each calibrated body is linked to a fused track (one id per person, the lowest
+  free number) by the distance of its torso centre; links are sticky while the sensor keeps its
+  body id, and a track lives while any sensor still sees it.
+* **Fusion.** For every incoming frame, one fused measurement per track: each sensor's newest
+  measurement of each joint, extrapolated to the frame's instant, weighted by its information
+  matrix (per-sensor per-joint noise estimated online, 1.5× larger along that sensor's viewing
+  ray, more for a stale one), its tracking state and how side-on the body is to that sensor.
+  The fused frames feed an ordinary ``SensorPipeline``: the same Kalman bank and estimator as
+  every sensor.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from edge import config
+from edge.core import topology
+from edge.core.calibrate import Calibration, mirror_index
+from edge.core.frame import Body, Frame, I, N, T
+from edge.core.pipeline import SensorPipeline
+from edge.core.topology import Topology
+
+Array = npt.NDArray[np.float64]
+States = npt.NDArray[np.int8]
+
+ALONG = 1.5  # noise along a sensor's viewing ray, relative to across it
+VEL_SIGMA = 0.3  # m/s: uncertainty of the velocity a stale measurement is extrapolated with
+STALE = 0.15  # s: a sensor's measurement older than this is not fused
+MAX_AHEAD = 0.1  # s: longest extrapolation of a measurement
+STATE_WEIGHT = {T: 1.0, I: 0.1, N: 1e-4}
+FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
+SWAP_MARGIN = 0.02  # m: a labelling must fit this much better to replace the other
+ASSOC = 0.6  # m: a body this close to a track (torso centres) joins it
+SPLIT = 0.9  # m: a linked body this far from the track's other sensors leaves it
+PAIR_GAP = 0.12  # s: reference frames further apart than this are not interpolated
+HISTORY = 1.0  # s of reference frames kept for pairing
+NOISE_GAIN = 0.03  # per frame: how fast a joint's noise estimate follows
+TORSO = ("SpineBase", "SpineMid", "SpineShoulder", "ShoulderLeft", "ShoulderRight", "HipLeft",
+         "HipRight")
+
+
+@dataclass
+class Seen:
+    """One body as one sensor saw it last: own space, reference space, noise and velocity."""
+
+    raw: Array  # (J,3) own camera space
+    state: States
+    t: float  # capture time on the reference clock
+    xyz: Array | None = None  # (J,3) reference space (None: sensor not calibrated)
+    v: Array | None = None  # (J,3) reference space, m/s
+    var: Array | None = None  # (J,) noise variance across the ray, m²
+    side: Array | None = None  # (J,) visibility weight from how side-on the body is
+    prev: tuple[Array, States, float] | None = None  # the measurement before (own space)
+    arrived: float = 0.0
+
+
+@dataclass
+class Stream:
+    """One fused sensor."""
+
+    name: str
+    calib: Calibration | None  # None for the reference
+    offset: float | None = None
+    last_t: float | None = None
+    last_seq: int = -1
+    bodies: dict[str, Seen] = field(default_factory=dict)
+    history: deque[tuple[float, dict[str, tuple[Array, States]]]] = field(
+        default_factory=deque)  # (receiver time, bodies) of recent frames
+    pending: deque[tuple[float, dict[str, tuple[Array, States]]]] = field(default_factory=deque)
+    arrived: float = -math.inf
+
+
+@dataclass
+class Track:
+    """One person in the fused stream."""
+
+    links: dict[str, str] = field(default_factory=dict)  # sensor → its body id
+    centre: Array | None = None
+    xyz: Array | None = None  # the last fused measurement
+    swap: dict[str, bool] = field(default_factory=dict)  # sensor → its left and right swapped
+
+
+class Fusion:
+    """The fused stream's state: streams, calibrations, tracks and the fused pipeline."""
+
+    def __init__(self, cfg: config.Config, topo: Topology | None = None) -> None:
+        self.cfg = cfg
+        self.topo = topo or topology.get("kinect_v2")
+        self.mirror = mirror_index(self.topo)
+        self.torso = np.array([self.topo.index[j] for j in TORSO if j in self.topo.index])
+        fj = self.topo.frame_joints
+        self.origin_j, self.up_j = fj[0], fj[1]
+        ix = self.topo.index
+        self.shoulders = (ix.get("ShoulderLeft", fj[2]), ix.get("ShoulderRight", fj[3]))
+        self.streams: dict[str, Stream] = {}
+        self.reference = cfg.fusion.reference or (cfg.fusion.sensors[0] if cfg.fusion.sensors
+                                                  else "")
+        self.tracks: dict[int, Track] = {}
+        self.ended: list[int] = []
+        self.pipe = SensorPipeline(cfg.pipeline, self.topo)
+        self.seq = 0
+        self.last_fused_t = -math.inf
+        self.src = (-1, "")
+        self.saved: dict[str, dict[str, object]] = {}  # restored calibrations not yet seen
+
+    # -- configuration -------------------------------------------------------------------
+    def wants(self, sensor: str) -> bool:
+        fc = self.cfg.fusion
+        return fc.enabled and (not fc.sensors or sensor in fc.sensors) and sensor != fc.name
+
+    @property
+    def active(self) -> bool:
+        """Two or more sensors seen, and the reference among them."""
+        return len(self.streams) >= 2 and self.reference in self.streams
+
+    def configure(self, cfg: config.Config) -> None:
+        self.cfg = cfg
+        self.pipe.configure(cfg.pipeline)
+
+    def _stream(self, sensor: str, now: float) -> Stream:
+        s = self.streams.get(sensor)
+        if s is None:
+            if not self.reference:
+                self.reference = sensor  # the first to appear (clean sorts by time, then name)
+            calib = None if sensor == self.reference else Calibration(
+                self.topo, seed=sum(map(ord, sensor)))
+            s = self.streams[sensor] = Stream(sensor, calib)
+            if calib is not None and sensor in self.saved:
+                try:
+                    calib.restore(self.saved.pop(sensor), now)
+                except ValueError:
+                    pass
+        return s
+
+    # -- input ---------------------------------------------------------------------------
+    def push(self, sensor: str, fr: Frame, arrival: float) -> None:
+        """One raw frame of ``sensor`` that its own pipeline accepted."""
+        if not self.wants(sensor) or fr.topology != self.topo.name:
+            return
+        s = self._stream(sensor, arrival)
+        if s.last_t is not None and (fr.t <= s.last_t and abs(fr.t - s.last_t) < 2.0):
+            return  # stale or duplicate (a clock jump beyond 2 s starts again)
+        if s.last_t is not None and abs(fr.t - s.last_t) >= 2.0:
+            s.offset, s.bodies = None, {}
+        s.last_t, s.last_seq, s.arrived = fr.t, fr.seq, arrival
+        delay = arrival - fr.t
+        if s.offset is None or delay < s.offset:
+            s.offset = delay
+        else:
+            s.offset += 0.002 * (delay - s.offset)
+        rx = fr.t + s.offset  # capture, on the receiver clock
+        bodies = {b.id: (b.xyz, b.state) for b in fr.bodies
+                  if b.xyz is not None and b.state is not None}
+        for b in fr.bodies:
+            if b.lost:
+                s.bodies.pop(b.id, None)
+        ref = self.streams.get(self.reference)
+        t_ref = rx - (ref.offset if ref is not None and ref.offset is not None else 0.0)
+        self._observe(s, bodies, t_ref, arrival)
+        self._calibrate(s, rx, bodies, arrival)
+        if not self.active:
+            return
+        self._associate(s, arrival)
+        t_out = max(t_ref, self.last_fused_t + 1e-4)
+        fused = self._frame(t_out)
+        if fused is not None:
+            self.src = (fr.seq, sensor)
+            self.last_fused_t = t_out
+            self.pipe.push(fused, arrival)
+
+    def _observe(self, s: Stream, bodies: dict[str, tuple[Array, States]], t: float,
+                 arrival: float) -> None:
+        """Update what ``s`` sees of each body: noise, visibility, reference-space position."""
+        pose = None if s.calib is None else (s.calib.pose if s.calib.usable else None)
+        for bid in [b for b in s.bodies if b not in bodies]:
+            if arrival - s.bodies[bid].arrived > self.cfg.pipeline.timeout:
+                del s.bodies[bid]
+        for bid, (raw, st) in bodies.items():
+            old = s.bodies.get(bid)
+            seen = Seen(raw, st, t, arrived=arrival)
+            seen.var = (old.var.copy() if old is not None and old.var is not None else
+                        np.full(len(raw), self.cfg.pipeline.noise_tracked ** 2))
+            if old is not None and old.prev is not None:
+                self._noise(seen.var, old.prev, (old.raw, old.state, old.t), (raw, st, t))
+            seen.prev = (old.raw, old.state, old.t) if old is not None else None
+            seen.side = self._side(raw)
+            if pose is not None:
+                seen.xyz = pose.apply(raw)
+                seen.v = np.zeros_like(raw)
+                if old is not None and old.xyz is not None and old.v is not None and (
+                        t - old.t) > 1e-3:
+                    both = (st == T) & (old.state == T)
+                    sample = (seen.xyz - old.xyz) / (t - old.t)
+                    speed = np.linalg.norm(sample, axis=-1)
+                    both &= speed < 5.0
+                    g = min(1.0, 0.4 * (t - old.t) * 30.0)
+                    seen.v = np.where(both[:, None], old.v + g * (sample - old.v), 0.8 * old.v)
+            s.bodies[bid] = seen
+
+    @staticmethod
+    def _noise(var: Array, a: tuple[Array, States, float], b: tuple[Array, States, float],
+               c: tuple[Array, States, float]) -> None:
+        """Follow each tracked joint's noise from how far the middle of three measurements is
+        off the line through its neighbours (white noise σ: variance σ²(1 + wa² + wc²) per axis)."""
+        (xa, sa, ta), (xb, sb, tb), (xc, sc, tc) = a, b, c
+        span = tc - ta
+        if span <= 1e-3 or span > 0.2:
+            return
+        wa, wc = (tc - tb) / span, (tb - ta) / span
+        e = xb - (wa * xa + wc * xc)
+        ok = (sa == T) & (sb == T) & (sc == T)
+        sample = (e * e).sum(axis=-1) / ((1.0 + wa * wa + wc * wc) * (2.0 + ALONG * ALONG))
+        sample = np.minimum(sample, 9.0 * var)  # a glitch moves the estimate only so far
+        var[ok] += NOISE_GAIN * (sample[ok] - var[ok])
+        np.clip(var, 1e-6, 0.05 ** 2, out=var)
+
+    def _side(self, raw: Array) -> Array:
+        """(J,) visibility: 1 facing the sensor (or the back to it); side-on, the joints on the
+        far side of the body count ``FAR_WEIGHT``."""
+        o, up = raw[self.origin_j], raw[self.up_j]
+        across = raw[self.shoulders[1]] - raw[self.shoulders[0]]
+        normal = np.cross(across, up - o)
+        ray = (o + up) / 2.0
+        nn, nr = float(np.linalg.norm(normal)), float(np.linalg.norm(ray))
+        if nn < 1e-9 or nr < 1e-9:
+            return np.ones(len(raw))
+        c2 = (float(normal @ ray) / (nn * nr)) ** 2
+        far = ((raw - (o + up) / 2.0) @ (ray / nr)) > 0.05
+        out: Array = np.where(far, c2 + (1.0 - c2) * FAR_WEIGHT, 1.0)
+        return out
+
+    # -- calibration ---------------------------------------------------------------------
+    def _calibrate(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States]],
+                   now: float) -> None:
+        ref = self.streams.get(self.reference)
+        if s.calib is None:  # the reference: keep its history, pair what waited for it
+            s.history.append((rx, bodies))
+            while s.history and s.history[0][0] < rx - HISTORY:
+                s.history.popleft()
+            for other in self.streams.values():
+                while other.pending and other.pending[0][0] <= rx:
+                    t0, b0 = other.pending.popleft()
+                    self._pair(other, t0, b0, now)
+            return
+        if ref is None or not bodies:
+            return
+        if ref.history and ref.history[-1][0] >= rx:
+            self._pair(s, rx, bodies, now)
+        else:
+            s.pending.append((rx, bodies))
+            while s.pending and s.pending[0][0] < rx - HISTORY:
+                s.pending.popleft()
+
+    def _pair(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States]],
+              now: float) -> None:
+        ref = self.streams[self.reference]
+        hist = ref.history
+        k = next((i for i in range(len(hist)) if hist[i][0] >= rx), None)
+        if k is None or k == 0 or s.calib is None:
+            return
+        (t0, b0), (t1, b1) = hist[k - 1], hist[k]
+        if t1 - t0 > PAIR_GAP:
+            return
+        w = (rx - t0) / max(t1 - t0, 1e-9)
+        refs: dict[str, tuple[Array, npt.NDArray[np.bool_]]] = {}
+        for bid, (x0, s0) in b0.items():
+            if bid in b1:
+                x1, s1 = b1[bid]
+                refs[bid] = ((1 - w) * x0 + w * x1, (s0 == T) & (s1 == T))
+        calib = s.calib
+        pairs: list[tuple[str, str]] = []
+        if len(refs) == 1 and len(bodies) == 1:
+            pairs = [(next(iter(refs)), next(iter(bodies)))]
+        elif calib.usable and calib.pose is not None and refs and bodies:
+            used: set[str] = set()
+            for bid, (x, st) in bodies.items():
+                c = self._centre(calib.pose.apply(x), st)
+                best = min(((float(np.linalg.norm(c - self._centre(rx_, rs.astype(np.int8) * T))),
+                             rid) for rid, (rx_, rs) in refs.items() if rid not in used),
+                           default=(math.inf, ""))
+                if best[0] < ASSOC:
+                    used.add(best[1])
+                    pairs.append((best[1], bid))
+        for rid, bid in pairs:
+            xr, mr = refs[rid]
+            xo, so = bodies[bid]
+            calib.add(xr, mr, xo, so == T, now)
+
+    # -- association ---------------------------------------------------------------------
+    def _centre(self, xyz: Array, state: States) -> Array:
+        ok = state[self.torso] == T
+        pts = xyz[self.torso][ok] if ok.any() else xyz[self.torso]
+        c: Array = pts.mean(axis=0)
+        return c
+
+    def _usable(self, s: Stream) -> bool:
+        return s.calib is None or s.calib.usable
+
+    def _associate(self, s: Stream, now: float) -> None:
+        timeout = self.cfg.pipeline.timeout
+        for tid, tr in list(self.tracks.items()):  # drop links to bodies gone or unusable
+            for name, bid in list(tr.links.items()):
+                st = self.streams.get(name)
+                if st is None or bid not in st.bodies or not self._usable(st) or (
+                        now - st.bodies[bid].arrived > timeout):
+                    del tr.links[name]
+            if not tr.links:
+                del self.tracks[tid]
+                self.ended.append(tid)
+        if not self._usable(s):
+            return
+        linked = {bid: tid for tid, tr in self.tracks.items()
+                  for n, bid in tr.links.items() if n == s.name}
+        for bid, seen in s.bodies.items():
+            if seen.xyz is None or seen.arrived != now:
+                continue
+            c = self._centre(seen.xyz, seen.state)
+            tid = linked.get(bid)
+            if tid is not None:
+                others = self._others_centre(self.tracks[tid], s.name)
+                if others is None or float(np.linalg.norm(c - others)) < SPLIT:
+                    continue
+                del self.tracks[tid].links[s.name]
+            best, best_d = None, ASSOC
+            for tid2, tr in self.tracks.items():
+                if s.name in tr.links or tr.centre is None:
+                    continue
+                d = float(np.linalg.norm(c - tr.centre))
+                if d < best_d:
+                    best, best_d = tid2, d
+            if best is None:
+                if len(self.tracks) >= self.cfg.pipeline.max_bodies:
+                    continue
+                best = next(i for i in range(1, len(self.tracks) + 2)
+                            if i not in self.tracks and i not in self.ended)
+                self.tracks[best] = Track(centre=c)
+            self.tracks[best].links[s.name] = bid
+        for tr in self.tracks.values():
+            bid2 = tr.links.get(s.name)
+            seen2 = s.bodies.get(bid2) if bid2 is not None else None
+            if seen2 is not None and seen2.xyz is not None and tr.xyz is not None:
+                tr.swap[s.name] = self._swapped(seen2, tr.xyz, tr.swap.get(s.name, False))
+
+    def _swapped(self, seen: Seen, last: Array, was: bool) -> bool:
+        """Whether this sensor labels the body's left and right the other way round from the
+        fused track (a body seen from behind), with a margin against flapping."""
+        assert seen.xyz is not None
+        ok = seen.state == T
+        okm = seen.state[self.mirror] == T
+        if ok.sum() < 4 or okm.sum() < 4:
+            return was
+        d = float(np.median(np.linalg.norm(seen.xyz - last, axis=-1)[ok]))
+        dm = float(np.median(np.linalg.norm(seen.xyz[self.mirror] - last, axis=-1)[okm]))
+        if was:
+            return not d < dm - SWAP_MARGIN
+        return dm < d - SWAP_MARGIN
+
+    def _others_centre(self, tr: Track, skip: str) -> Array | None:
+        cs = [self._centre(b.xyz, b.state) for n, bid in tr.links.items() if n != skip
+              for b in [self.streams[n].bodies.get(bid)] if b is not None and b.xyz is not None]
+        return np.mean(cs, axis=0) if cs else None
+
+    # -- fusion --------------------------------------------------------------------------
+    def _frame(self, t: float) -> Frame | None:
+        bodies: list[Body] = []
+        for tid, tr in sorted(self.tracks.items()):
+            parts = [(self.streams[n], seen, tr.swap.get(n, False))
+                     for n, bid in sorted(tr.links.items())
+                     for seen in [self.streams[n].bodies.get(bid)]
+                     if seen is not None and seen.xyz is not None and t - seen.t <= STALE]
+            if not parts:
+                continue
+            xyz, state = self._combine(parts, t)
+            tr.centre = self._centre(xyz, state)
+            tr.xyz = xyz
+            bodies.append(Body(str(tid), xyz, state))
+        room = max(self.cfg.pipeline.max_bodies - len(bodies), 0)
+        bodies += [Body(str(tid)) for tid in self.ended[:room]]
+        self.ended = self.ended[room:]
+        if not bodies:
+            return None
+        self.seq += 1
+        return Frame(self.seq, t, tuple(bodies))
+
+    def _combine(self, parts: list[tuple[Stream, Seen, bool]], t: float
+                 ) -> tuple[Array, States]:
+        """Information-weighted mean of each joint over the sensors (``parts``) at time ``t``."""
+        J = self.topo.n_joints
+        info = np.zeros((J, 3, 3))
+        vec = np.zeros((J, 3))
+        best = np.zeros(J, dtype=np.int8)
+        a = ALONG * ALONG - 1.0
+        eye = np.eye(3)
+        for s, seen, swap in parts:
+            assert seen.xyz is not None and seen.v is not None
+            assert seen.var is not None and seen.side is not None
+            dt = min(max(t - seen.t, 0.0), MAX_AHEAD)
+            x = seen.xyz + seen.v * dt
+            p = self.mirror if swap else slice(None)
+            x, var, side, st = x[p], seen.var[p], seen.side[p], seen.state[p]
+            origin = (np.zeros(3) if s.calib is None or s.calib.pose is None
+                      else s.calib.pose.translation)
+            ray = x - origin
+            ray /= np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-9)
+            stale = (VEL_SIGMA * dt) ** 2
+            base = var + stale
+            k = var * a / (base + var * a)
+            w = np.array([STATE_WEIGHT.get(int(c), 1e-4) for c in st]) * side
+            m = (eye[None] - k[:, None, None] * np.einsum("ji,jk->jik", ray, ray)) * (
+                w / base)[:, None, None]
+            info += m
+            vec += np.einsum("jik,jk->ji", m, x)
+            best = np.maximum(best, np.where(st == T, 2, np.where(st == I, 1, 0)).astype(np.int8))
+        xyz: Array = np.linalg.solve(info + 1e-12 * eye[None], vec[..., None])[..., 0]
+        state = np.where(best == 2, T, np.where(best == 1, I, N)).astype(np.int8)
+        return xyz, state
+
+    # -- output --------------------------------------------------------------------------
+    def tick(self, now: float) -> Frame | None:
+        """The fused frame for receiver time ``now`` (None: nothing to send)."""
+        if not self.active:
+            return None
+        out = self.pipe.tick(now)
+        if out is None:
+            return None
+        extra = {"src": str(self.src[0]), "from": self.src[1],
+                 "sensors": ",".join(self.contributing(now))}
+        if out.topology != "kinect_v2":
+            extra["topo"] = out.topology
+        return Frame(out.seq, out.t, out.bodies, extra)
+
+    def contributing(self, now: float) -> list[str]:
+        """The sensors fused now: the reference and every calibrated one, heard from lately."""
+        timeout = self.cfg.pipeline.timeout
+        return sorted(n for n, s in self.streams.items()
+                      if self._usable(s) and now - s.arrived <= max(timeout, 1.0))
+
+    # -- calibration state ---------------------------------------------------------------
+    def calibration(self, now: float) -> dict[str, object]:
+        """Every sensor's calibration, for edge/status, edge/calibration and the state file."""
+        sensors: dict[str, object] = {}
+        for name, s in sorted(self.streams.items()):
+            if s.calib is None:
+                sensors[name] = {"state": "reference", "residual": 0.0, "age": None,
+                                 "rotation": np.eye(3).tolist(), "translation": [0.0] * 3}
+            else:
+                sensors[name] = s.calib.export(now)
+        for name, data in self.saved.items():
+            sensors.setdefault(name, {**data, "state": "saved"})
+        return {"reference": self.reference, "name": self.cfg.fusion.name, "sensors": sensors}
+
+    def restore(self, data: dict[str, object], now: float) -> None:
+        """Take back saved calibrations (``calibration()``'s output) for the same reference."""
+        if not isinstance(data, dict):
+            return
+        ref, sensors = data.get("reference"), data.get("sensors")
+        if not isinstance(ref, str) or not isinstance(sensors, dict):
+            return
+        if self.reference and ref != self.reference:
+            return  # calibrated against another reference: start again
+        self.reference = self.reference or ref
+        for name, entry in sensors.items():
+            if name == self.reference or not isinstance(entry, dict) or "rotation" not in entry:
+                continue
+            s = self.streams.get(name)
+            if s is not None and s.calib is not None:
+                try:
+                    s.calib.restore(entry, now)
+                except ValueError:
+                    continue
+            else:
+                self.saved[name] = entry
+
+    def reset(self, sensor: str | None = None) -> list[str]:
+        """Forget the calibration of ``sensor`` (all when None); returns the sensors reset."""
+        done = []
+        for name in ([sensor] if sensor else list(self.streams) + list(self.saved)):
+            self.saved.pop(name, None)
+            s = self.streams.get(name)
+            if s is not None and s.calib is not None:
+                s.calib = Calibration(self.topo, seed=sum(map(ord, name)))
+                s.pending.clear()
+                for seen in s.bodies.values():
+                    seen.xyz = None
+            done.append(name)
+        return sorted(set(done) - {self.reference})
+
+
+class FusedOutput:
+    """The fused stream as a ``clean.SensorFilter``: frames go in through ``Fusion.push``."""
+
+    def __init__(self, fusion: Fusion) -> None:
+        self.fusion = fusion
+
+    def push(self, frame: Frame, arrival: float) -> str | None:
+        return None
+
+    def tick(self, now: float) -> Frame | None:
+        return self.fusion.tick(now)
