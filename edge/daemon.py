@@ -7,7 +7,9 @@ from the monotonic clock, never from input; a stale frame is never queued (there
 
 Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out, plus the validated
 raw frame mirrored on ``<corrected_prefix>/<sensor>/raw``; retained ``edge/info`` and
-``edge/status`` (will: offline); requests on ``edge/control`` (docs/topics.md).
+``edge/status`` (will: offline); requests on ``edge/control`` (docs/topics.md). With two or
+more sensors, ``edge.fusion`` adds the fused stream ``<corrected_prefix>/<fusion.name>`` and the
+retained ``edge/calibration``.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import FORMAT, __version__, config, mqtt, service
+from edge import FORMAT, __version__, config, fusion, mqtt, service
 from edge.core import frame, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
@@ -107,6 +109,8 @@ class Daemon:
         self.backoff = mqtt.Backoff()
         self._grid: tuple[float, int] | None = None
         self.broker: dict[str, Any] = {}  # the newest edge/broker document
+        self.fused = (fusion.Fused(cfg, self.started, fusion.state_path())
+                      if cfg.fusion.enabled else None)
 
     # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -173,6 +177,11 @@ class Daemon:
             return
         sensor.frames_in += 1
         sensor.last_arrival = now
+        if self.fused is not None and self.fused.fusion.wants(name):
+            try:
+                self.fused.push(name, fr, now)
+            except Exception as exc:  # fusion must not take the per-sensor streams down
+                self.drops.add("fusion_error", name, repr(exc), now)
         if sensor.unsent is None:
             sensor.unsent = now
         if dc.mirror_raw:
@@ -207,6 +216,11 @@ class Daemon:
             cmd = req.get("cmd")
             if cmd == "show":
                 answer["data"] = config.to_dict(self.cfg)["pipeline"]
+            elif cmd == "calibration":
+                if self.fused is None:
+                    raise ConfigError("fusion is off (fusion.enabled = false)")
+                answer["data"] = self.fused.control(req, time.monotonic())
+                self._publish_calibration(time.monotonic())
             elif cmd == "tune":
                 pairs = req.get("set")
                 if not isinstance(pairs, dict) or not pairs:
@@ -223,7 +237,8 @@ class Daemon:
                 answer["data"] = config.to_dict(self.cfg)["pipeline"]
                 answer["persisted"] = persist
             else:
-                raise ConfigError(f"unknown cmd {cmd!r}; expected 'show' or 'tune'")
+                raise ConfigError(f"unknown cmd {cmd!r}; expected 'show', 'tune' or "
+                                  "'calibration'")
         except (ConfigError, OSError) as exc:
             answer.update(status="error", error=str(exc))
         self.client.publish(reply_to, json.dumps(answer), qos=0)
@@ -234,6 +249,8 @@ class Daemon:
         self.cfg = cfg
         for s in self.sensors.values():
             s.pipe.configure(cfg.pipeline)
+        if self.fused is not None:
+            self.fused.configure(cfg)
         if rate_changed:
             self._grid = None
         self._publish_info()
@@ -257,6 +274,8 @@ class Daemon:
                 "status": STATUS_TOPIC,
                 "control": CONTROL_TOPIC,
                 "info": INFO_TOPIC,
+                "calibration": fusion.CALIBRATION_TOPIC,
+                "fused": f"{dc.corrected_prefix}/{cfg.fusion.name}",
             },
             "listeners": {"mqtt": cfg.broker.port, "ws": cfg.broker.ws_port,
                           "http": cfg.http.port if cfg.http.enabled else 0},
@@ -297,11 +316,24 @@ class Daemon:
             "rate": self.cfg.pipeline.rate,
             "method": self.cfg.pipeline.method,
             "broker": self.broker,
+            "calibration": (fusion.summary(self.fused.calibration(now))
+                            if self.fused is not None else {}),
         }
 
     def _publish_status(self) -> None:
         if self.connected:
             self.client.publish(STATUS_TOPIC, json.dumps(self.status()), qos=1, retain=True)
+        if self.fused is not None:
+            now = time.monotonic()
+            if self.fused.changed(now):
+                self._publish_calibration(now)
+            self.fused.save(now)
+
+    def _publish_calibration(self, now: float) -> None:
+        """Retained edge/calibration: every sensor's pose in the reference camera space."""
+        if self.connected and self.fused is not None:
+            self.client.publish(fusion.CALIBRATION_TOPIC,
+                                json.dumps(self.fused.calibration(now)), qos=1, retain=True)
 
     def _update_rates(self, dt: float) -> None:
         for s in self.sensors.values():
@@ -329,6 +361,23 @@ class Daemon:
             if s.unsent is not None:
                 self.latency.append(now - s.unsent)
                 s.unsent = None
+        if self.fused is not None:
+            self._tick_fused(now, prefix)
+
+    def _tick_fused(self, now: float, prefix: str) -> None:
+        assert self.fused is not None
+        try:
+            out = self.fused.tick(now)
+        except Exception as exc:  # logged, rate-limited, by Drops
+            self.drops.add("fusion_error", self.fused.name, repr(exc), now)
+            return
+        if out is None:
+            return
+        bad = malformed(out, self.cfg.pipeline.max_bodies)
+        if bad:
+            self.drops.add("bad_output", self.fused.name, bad, now)
+        elif self.connected:
+            self.client.publish(f"{prefix}/{self.fused.name}", frame.serialize(out), qos=0)
 
     def _connect(self) -> None:
         m = self.cfg.mqtt
@@ -387,6 +436,9 @@ class Daemon:
 
     def _shutdown(self) -> int:
         service.stopping()
+        if self.fused is not None:
+            self.fused.changed(time.monotonic())
+            self.fused.save(time.monotonic(), force=True)
         if self.connected:
             info = self.client.publish(STATUS_TOPIC, OFFLINE, qos=1, retain=True)
             deadline = time.monotonic() + 1.0

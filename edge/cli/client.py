@@ -103,6 +103,11 @@ def format_status(snap: Any, problems: list[str]) -> str:
     for name, s in (st.get("sensors") or {}).items():
         lines.append(f"  sensor {name}: {s.get('bodies')} bodies, in {s.get('in_hz')} Hz, "
                      f"out {s.get('out_hz')} Hz ({s.get('topology')})")
+    for name, c in (st.get("calibration") or {}).items():
+        res, age = c.get("residual_mm"), c.get("age")
+        lines.append(f"  calibration {name}: {c.get('state')}"
+                     + (f", residual {res:.0f} mm" if res is not None else "")
+                     + (f", age {age:.0f} s" if age is not None else ""))
     settings = info.get("pipeline") or {}
     if settings:
         shown = ", ".join(f"{k}={settings[k]}" for k in ("method", "rate", "process_noise",

@@ -49,6 +49,7 @@ REFINE_EVERY = 5.0  # s between refinements once ok
 MOVED_RESIDUAL = 0.12  # m: a frame residual above this (and 3× the pose's) is suspect
 MOVED_FOR = 2.0  # s of suspect frames that mean the sensor was moved
 SMOOTH = 0.5  # s: time constant of the running frame residual
+MAX_LAG = 0.25  # s: the largest time lag between two sensors' frames that is estimated
 
 
 def mirror_index(topo: Topology) -> npt.NDArray[np.intp]:
@@ -107,6 +108,7 @@ class Calibration:
         self.seed = seed
         self.ref = np.zeros((MAX_FRAMES, J, 3))
         self.obs = np.zeros((MAX_FRAMES, J, 3))
+        self.vel = np.zeros((MAX_FRAMES, J, 3))  # this sensor's joint velocities, m/s
         self.mask = np.zeros((MAX_FRAMES, J), dtype=bool)  # both tracked, as labelled
         self.mask_s = np.zeros((MAX_FRAMES, J), dtype=bool)  # both tracked, swapped
         self.time = np.zeros(MAX_FRAMES)
@@ -123,14 +125,22 @@ class Calibration:
         self.running_t = -math.inf
         self.high_since: float | None = None
         self.moves = 0
+        self.lag = 0.0  # s: a frame of this sensor stamped t shows the reference's instant t + lag
 
     # -- input ---------------------------------------------------------------------------
     @property
     def usable(self) -> bool:
         return self.pose is not None and self.state in ("ok", "restored")
 
-    def add(self, ref: Array, ref_ok: Mask, obs: Array, obs_ok: Mask, now: float) -> None:
-        """One co-observation: the same body at one instant, (J,3) each, and the tracked masks."""
+    @property
+    def suspect(self) -> bool:
+        """The newest co-observations stopped fitting the pose (it may have been moved)."""
+        return self.high_since is not None
+
+    def add(self, ref: Array, ref_ok: Mask, obs: Array, obs_ok: Mask, now: float,
+            vel: Array | None = None) -> None:
+        """One co-observation: the same body at one instant, (J,3) each, the tracked masks, and
+        this sensor's joint velocities (for the time lag between the two sensors)."""
         both = ref_ok & obs_ok
         swapped = ref_ok & obs_ok[self.mirror]
         if max(int(both.sum()), int(swapped.sum())) < MIN_JOINTS:
@@ -139,6 +149,7 @@ class Calibration:
             self._watch(ref, obs, both, swapped, now)
         k = self.head
         self.ref[k], self.obs[k], self.mask[k], self.mask_s[k] = ref, obs, both, swapped
+        self.vel[k] = 0.0 if vel is None else vel
         self.time[k] = now
         self.head = (k + 1) % MAX_FRAMES
         self.n = min(self.n + 1, MAX_FRAMES)
@@ -186,7 +197,7 @@ class Calibration:
         idx = np.flatnonzero(keep)
         order = idx[np.argsort(self.time[idx], kind="stable")]
         m = len(order)
-        for arr in (self.ref, self.obs, self.mask, self.mask_s, self.time):
+        for arr in (self.ref, self.obs, self.vel, self.mask, self.mask_s, self.time):
             arr[:m] = arr[order]
         self.n, self.head = m, m % MAX_FRAMES
 
@@ -197,9 +208,10 @@ class Calibration:
             return np.arange(self.n)
         return np.unique(np.linspace(0, self.n - 1, count).round().astype(np.intp))
 
-    def _distances(self, pose: Pose, rows: npt.NDArray[np.intp]) -> tuple[Array, Array]:
+    def _distances(self, pose: Pose, rows: npt.NDArray[np.intp], lag: float = 0.0
+                   ) -> tuple[Array, Array]:
         """(K,J) joint distances as labelled and swapped (inf where not co-tracked)."""
-        pred = pose.apply(self.obs[rows])
+        pred = pose.apply(self.obs[rows] - lag * self.vel[rows])
         ref = self.ref[rows]
         d = np.linalg.norm(pred - ref, axis=-1)
         ds = np.linalg.norm(pred[:, self.mirror] - ref, axis=-1)
@@ -218,21 +230,30 @@ class Calibration:
     def _refine(self, pose: Pose, rows: npt.NDArray[np.intp], rounds: int = 6
                 ) -> tuple[Pose, float, int]:
         residual, used = math.nan, 0
+        lag = self.lag
         for _ in range(rounds):
-            d, ds = self._distances(pose, rows)
+            d, ds = self._distances(pose, rows, lag)
             # per frame, the labelling with more inliers (then the smaller median)
             n_d, n_s = (d < INLIER).sum(axis=1), (ds < INLIER).sum(axis=1)
             swap = n_s > n_d
             dist = np.where(swap[:, None], ds, d)
             obs = np.where(swap[:, None, None], self.obs[rows][:, self.mirror], self.obs[rows])
+            vel = np.where(swap[:, None, None], self.vel[rows][:, self.mirror], self.vel[rows])
             ok = dist < OUTLIER
             if int(ok.sum()) < MIN_JOINTS:
                 break
             w = 1.0 / (1.0 + (dist[ok] / SCALE) ** 2)
-            r, t = kabsch(obs[ok], self.ref[rows][ok], w)
+            r, t = kabsch(obs[ok] - lag * vel[ok], self.ref[rows][ok], w)
             pose = Pose(r, t)
             residual, used = float(np.median(dist[ok])), int(ok.sum())
-        d, ds = self._distances(pose, rows)
+            # the lag: x_ref ≈ R (x − lag v) + t, least squares in lag given R, t
+            rv = vel[ok] @ r.T
+            res = pose.apply(obs[ok]) - self.ref[rows][ok]
+            den = float((w * (rv * rv).sum(-1)).sum())
+            if den > 1e-3 * len(w):  # enough motion to tell
+                lag = min(max(float((w * (res * rv).sum(-1)).sum()) / den, -MAX_LAG), MAX_LAG)
+        self.lag = lag
+        d, ds = self._distances(pose, rows, lag)
         best = np.minimum(d, ds)
         fine = best < OUTLIER
         if fine.any():
@@ -279,6 +300,7 @@ class Calibration:
             "age": None if not math.isfinite(self.updated) else round(now - self.updated, 3),
             "frames": self.n,
             "moves": self.moves,
+            "lag_ms": round(1e3 * self.lag, 1),
         }
         if self.pose is not None:
             out["rotation"] = [[round(float(v), 7) for v in row] for row in self.pose.rotation]

@@ -82,8 +82,9 @@ class Stream:
     last_seq: int = -1
     bodies: dict[str, Seen] = field(default_factory=dict)
     history: deque[tuple[float, dict[str, tuple[Array, States]]]] = field(
-        default_factory=deque)  # (receiver time, bodies) of recent frames
-    pending: deque[tuple[float, dict[str, tuple[Array, States]]]] = field(default_factory=deque)
+        default_factory=deque)  # the reference: (receiver time, bodies) of recent frames
+    pending: deque[tuple[float, dict[str, tuple[Array, States, Array | None]]]] = field(
+        default_factory=deque)  # frames waiting for the reference's frame after them
     arrived: float = -math.inf
 
 
@@ -173,7 +174,8 @@ class Fusion:
                 s.bodies.pop(b.id, None)
         ref = self.streams.get(self.reference)
         t_ref = rx - (ref.offset if ref is not None and ref.offset is not None else 0.0)
-        self._observe(s, bodies, t_ref, arrival)
+        lag = s.calib.lag if s.calib is not None and s.calib.usable else 0.0
+        self._observe(s, bodies, t_ref + lag, arrival)
         self._calibrate(s, rx, bodies, arrival)
         if not self.active:
             return
@@ -201,8 +203,8 @@ class Fusion:
                 self._noise(seen.var, old.prev, (old.raw, old.state, old.t), (raw, st, t))
             seen.prev = (old.raw, old.state, old.t) if old is not None else None
             seen.side = self._side(raw)
-            if pose is not None:
-                seen.xyz = pose.apply(raw)
+            if pose is not None or s.calib is None:
+                seen.xyz = raw.copy() if pose is None else pose.apply(raw)
                 seen.v = np.zeros_like(raw)
                 if old is not None and old.xyz is not None and old.v is not None and (
                         t - old.t) > 1e-3:
@@ -261,6 +263,8 @@ class Fusion:
             return
         if ref is None or not bodies:
             return
+        bodies = {bid: (x, st, self._velocity(s.bodies.get(bid))) for bid, (x, st) in
+                  bodies.items()}
         if ref.history and ref.history[-1][0] >= rx:
             self._pair(s, rx, bodies, now)
         else:
@@ -268,7 +272,17 @@ class Fusion:
             while s.pending and s.pending[0][0] < rx - HISTORY:
                 s.pending.popleft()
 
-    def _pair(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States]],
+    @staticmethod
+    def _velocity(seen: Seen | None) -> Array | None:
+        """A body's joint velocities in its sensor's own space from its last two frames."""
+        if seen is None or seen.prev is None or seen.t - seen.prev[2] <= 1e-3:
+            return None
+        x0, s0, t0 = seen.prev
+        v: Array = (seen.raw - x0) / (seen.t - t0)
+        v[(s0 != T) | (seen.state != T) | (np.linalg.norm(v, axis=-1) > 5.0)] = 0.0
+        return v
+
+    def _pair(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States, Array | None]],
               now: float) -> None:
         ref = self.streams[self.reference]
         hist = ref.history
@@ -290,7 +304,7 @@ class Fusion:
             pairs = [(next(iter(refs)), next(iter(bodies)))]
         elif calib.usable and calib.pose is not None and refs and bodies:
             used: set[str] = set()
-            for bid, (x, st) in bodies.items():
+            for bid, (x, st, _v) in bodies.items():
                 c = self._centre(calib.pose.apply(x), st)
                 best = min(((float(np.linalg.norm(c - self._centre(rx_, rs.astype(np.int8) * T))),
                              rid) for rid, (rx_, rs) in refs.items() if rid not in used),
@@ -300,8 +314,8 @@ class Fusion:
                     pairs.append((best[1], bid))
         for rid, bid in pairs:
             xr, mr = refs[rid]
-            xo, so = bodies[bid]
-            calib.add(xr, mr, xo, so == T, now)
+            xo, so, vo = bodies[bid]
+            calib.add(xr, mr, xo, so == T, now, vo)
 
     # -- association ---------------------------------------------------------------------
     def _centre(self, xyz: Array, state: States) -> Array:
@@ -355,8 +369,13 @@ class Fusion:
         for tr in self.tracks.values():
             bid2 = tr.links.get(s.name)
             seen2 = s.bodies.get(bid2) if bid2 is not None else None
-            if seen2 is not None and seen2.xyz is not None and tr.xyz is not None:
-                tr.swap[s.name] = self._swapped(seen2, tr.xyz, tr.swap.get(s.name, False))
+            if seen2 is None or seen2.xyz is None or s.calib is None:
+                continue  # the reference's labels are the fused stream's
+            target = self._others(tr, s.name)
+            if target is None:
+                target = tr.xyz
+            if target is not None:
+                tr.swap[s.name] = self._swapped(seen2, target, tr.swap.get(s.name, False))
 
     def _swapped(self, seen: Seen, last: Array, was: bool) -> bool:
         """Whether this sensor labels the body's left and right the other way round from the
@@ -372,6 +391,14 @@ class Fusion:
             return not d < dm - SWAP_MARGIN
         return dm < d - SWAP_MARGIN
 
+    def _others(self, tr: Track, skip: str) -> Array | None:
+        """The mean pose of a track as the sensors other than ``skip`` see it (their labels
+        already put right), or None."""
+        xs = [b.xyz[self.mirror] if tr.swap.get(n, False) else b.xyz
+              for n, bid in tr.links.items() if n != skip
+              for b in [self.streams[n].bodies.get(bid)] if b is not None and b.xyz is not None]
+        return np.mean(xs, axis=0) if xs else None
+
     def _others_centre(self, tr: Track, skip: str) -> Array | None:
         cs = [self._centre(b.xyz, b.state) for n, bid in tr.links.items() if n != skip
               for b in [self.streams[n].bodies.get(bid)] if b is not None and b.xyz is not None]
@@ -384,7 +411,9 @@ class Fusion:
             parts = [(self.streams[n], seen, tr.swap.get(n, False))
                      for n, bid in sorted(tr.links.items())
                      for seen in [self.streams[n].bodies.get(bid)]
-                     if seen is not None and seen.xyz is not None and t - seen.t <= STALE]
+                     if seen is not None and seen.xyz is not None and t - seen.t <= STALE
+                     and not (self.streams[n].calib is not None
+                              and self.streams[n].calib.suspect)]
             if not parts:
                 continue
             xyz, state = self._combine(parts, t)

@@ -37,7 +37,7 @@ class View:
     latency: float = 0.02
     clock: float = 0.0  # s added to this sensor's frame times (its own clock)
     upside_down: bool = False
-    swap_behind: bool = True  # left/right labels swapped while the person turns their back
+    swap_behind: bool = False  # left/right labels swapped while the person turns their back
     bump_at: float | None = None  # s: the sensor is knocked at this time
     bump_deg: float = 8.0  # turned this much about its vertical axis
     bump_shift: tuple[float, float, float] = (0.15, 0.0, 0.05)  # m, in its own space
