@@ -23,6 +23,7 @@ reference sensor's camera space, once two or more sensors have been seen.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -144,10 +145,8 @@ class Fusion:
                 self.topo, seed=sum(map(ord, sensor)))
             s = self.streams[sensor] = Stream(sensor, calib)
             if calib is not None and sensor in self.saved:
-                try:
+                with contextlib.suppress(ValueError):  # a bad saved pose: calibrate again
                     calib.restore(self.saved.pop(sensor), now)
-                except ValueError:
-                    pass
         return s
 
     # -- input ---------------------------------------------------------------------------
@@ -263,12 +262,12 @@ class Fusion:
             return
         if ref is None or not bodies:
             return
-        bodies = {bid: (x, st, self._velocity(s.bodies.get(bid))) for bid, (x, st) in
+        moving = {bid: (x, st, self._velocity(s.bodies.get(bid))) for bid, (x, st) in
                   bodies.items()}
         if ref.history and ref.history[-1][0] >= rx:
-            self._pair(s, rx, bodies, now)
+            self._pair(s, rx, moving, now)
         else:
-            s.pending.append((rx, bodies))
+            s.pending.append((rx, moving))
             while s.pending and s.pending[0][0] < rx - HISTORY:
                 s.pending.popleft()
 
@@ -324,6 +323,10 @@ class Fusion:
         c: Array = pts.mean(axis=0)
         return c
 
+    @staticmethod
+    def _suspect(s: Stream) -> bool:
+        return s.calib is not None and s.calib.suspect
+
     def _usable(self, s: Stream) -> bool:
         return s.calib is None or s.calib.usable
 
@@ -340,18 +343,18 @@ class Fusion:
                 self.ended.append(tid)
         if not self._usable(s):
             return
-        linked = {bid: tid for tid, tr in self.tracks.items()
+        linked: dict[str, int] = {bid: tid for tid, tr in self.tracks.items()
                   for n, bid in tr.links.items() if n == s.name}
         for bid, seen in s.bodies.items():
             if seen.xyz is None or seen.arrived != now:
                 continue
             c = self._centre(seen.xyz, seen.state)
-            tid = linked.get(bid)
-            if tid is not None:
-                others = self._others_centre(self.tracks[tid], s.name)
+            had = linked.get(bid)
+            if had is not None:
+                others = self._others_centre(self.tracks[had], s.name)
                 if others is None or float(np.linalg.norm(c - others)) < SPLIT:
                     continue
-                del self.tracks[tid].links[s.name]
+                del self.tracks[had].links[s.name]
             best, best_d = None, ASSOC
             for tid2, tr in self.tracks.items():
                 if s.name in tr.links or tr.centre is None:
@@ -412,8 +415,7 @@ class Fusion:
                      for n, bid in sorted(tr.links.items())
                      for seen in [self.streams[n].bodies.get(bid)]
                      if seen is not None and seen.xyz is not None and t - seen.t <= STALE
-                     and not (self.streams[n].calib is not None
-                              and self.streams[n].calib.suspect)]
+                     and not self._suspect(self.streams[n])]
             if not parts:
                 continue
             xyz, state = self._combine(parts, t)
@@ -457,7 +459,8 @@ class Fusion:
             info += m
             vec += np.einsum("jik,jk->ji", m, x)
             best = np.maximum(best, np.where(st == T, 2, np.where(st == I, 1, 0)).astype(np.int8))
-        xyz: Array = np.linalg.solve(info + 1e-12 * eye[None], vec[..., None])[..., 0]
+        xyz: Array = np.linalg.solve(info + 1e-12 * eye[None], vec[..., None])[..., 0].astype(
+            np.float64)
         state = np.where(best == 2, T, np.where(best == 1, I, N)).astype(np.int8)
         return xyz, state
 
@@ -538,7 +541,7 @@ class FusedOutput:
     def __init__(self, fusion: Fusion) -> None:
         self.fusion = fusion
 
-    def push(self, frame: Frame, arrival: float) -> str | None:
+    def push(self, frame: Frame, arrival: float) -> str | None:  # noqa: ARG002 - the protocol
         return None
 
     def tick(self, now: float) -> Frame | None:
