@@ -1,0 +1,409 @@
+"""Several sensors, one skeleton: calibration, association, fusion, offline and live.
+
+The scenes come from a real recording (a bundled MSR Labanotation clip, played forwards then
+backwards so it runs long enough) seen by a second sensor at a known rigid pose, with
+independent noise, its own clock and latency; ``edge.eval.multi`` adds simulated walking
+scenes when the shared mocap is there.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from conftest import BACKENDS, BrokerProcess, PahoClient
+from test_daemon import collect, start_daemon, wait_for
+
+import edge
+from edge import config, fusion, importers
+from edge.cli import cli
+from edge.core import clean, frame, fuse, topology
+from edge.core.calibrate import Pose, angle_deg, kabsch, mirror_index
+from edge.core.frame import Body, F, Frame, T
+from edge.core.recording import Record
+from edge.errors import ConfigError
+from edge.eval import multi, report
+
+DATA = Path(edge.__file__).parent / "data"
+CFG = config.from_dict({"fusion": {"reference": "a"}})
+MIRROR = mirror_index(topology.get())
+
+
+def rot(axis: str, deg: float) -> np.ndarray:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+            "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis].astype(float)
+
+
+def clip(seconds: float = 24.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, xyz (n,25,3), state (n,25)) of a real recording, forwards then backwards until it
+    lasts ``seconds``."""
+    recs = list(importers.laban(DATA / "Ges03_drawlines.csv"))
+    frames = [frame.parse(r.payload) for r in recs]
+    t = np.array([f.t for f in frames])
+    xyz = np.stack([f.bodies[0].xyz for f in frames])  # type: ignore[misc]
+    st = np.stack([f.bodies[0].state for f in frames])  # type: ignore[misc]
+    dt = float(np.median(np.diff(t)))
+    out_x, out_s = [xyz], [st]
+    n = len(t)
+    while len(out_x) * n * dt < seconds:
+        out_x.append(out_x[-1][::-1])
+        out_s.append(out_s[-1][::-1])
+    X, S = np.concatenate(out_x), np.concatenate(out_s)
+    return np.arange(len(X)) * dt, X, S
+
+
+def stream(name: str, t: np.ndarray, xyz: np.ndarray, st: np.ndarray, *, pose: Pose | None = None,
+           clock: float = 0.0, latency: float = 0.02, noise: float = 0.004, seed: int = 0,
+           swap: bool = False, body: str = "1", every: int = 1,
+           drop: tuple[float, float] | None = None, bump: tuple[float, Pose] | None = None
+           ) -> list[Record]:
+    """Raw records of sensor ``name`` seeing ``xyz`` (reference space) from ``pose`` (its pose
+    in the reference space: x_ref = R x + t)."""
+    rng = np.random.default_rng(seed)
+    recs = []
+    for k in range(0, len(t), every):
+        if drop is not None and drop[0] <= t[k] < drop[1]:
+            continue
+        p = pose if bump is None or t[k] < bump[0] else bump[1]
+        x = xyz[k] if p is None else (xyz[k] - p.translation) @ p.rotation
+        x = x + rng.normal(0.0, noise, x.shape)
+        s = st[k]
+        if swap:
+            x, s = x[MIRROR], s[MIRROR]
+        bid = body if drop is None or t[k] < drop[0] else body + "x"  # a new id after a gap
+        fr = Frame(k, float(t[k]) + clock, (Body(bid, x, s),))
+        arrival = float(t[k]) + latency + float(rng.uniform(0.0, 0.01))
+        recs.append(Record(arrival, f"skeleton/raw/{name}", frame.serialize(fr).decode()))
+    return recs
+
+
+def run_fusion(records: list[Record], cfg: config.Config = CFG) -> fuse.Fusion:
+    fu = fuse.Fusion(cfg)
+    for rec in sorted(records, key=lambda r: r.t):
+        fu.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), rec.t)
+    return fu
+
+
+def pose_error(fu: fuse.Fusion, sensor: str, true: Pose) -> tuple[float, float]:
+    calib = fu.streams[sensor].calib
+    assert calib is not None and calib.pose is not None, fu.calibration(0.0)
+    return multi.calibration_error(calib.pose, true)
+
+
+B_POSE = Pose(rot("y", 90.0), np.array([2.2, 0.1, 2.4]))
+
+
+def test_kabsch_recovers_a_rigid_motion_and_never_a_reflection() -> None:
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(30, 3))
+    r = rot("y", 130.0) @ rot("x", 20.0)
+    q = p @ r.T + np.array([1.0, -2.0, 0.5])
+    r2, t2 = kabsch(p, q, np.ones(30))
+    assert angle_deg(r2 @ r.T) < 1e-6 and np.allclose(t2, [1.0, -2.0, 0.5])
+    mirrored = q * np.array([-1.0, 1.0, 1.0])
+    r3, _ = kabsch(p, mirrored, np.ones(30))
+    assert np.linalg.det(r3) > 0.99
+
+
+@pytest.mark.parametrize(("pose", "swap"), [
+    (B_POSE, False),
+    (Pose(rot("y", 180.0), np.array([0.2, 0.0, 5.2])), True),  # facing us, sees the back
+    (Pose(rot("y", 60.0) @ rot("z", 180.0), np.array([2.0, 1.8, 1.0])), False),  # upside down
+], ids=["90deg", "180deg-turn-swapped", "upside-down"])
+def test_calibration_from_a_real_recording(pose: Pose, swap: bool) -> None:
+    t, xyz, st = clip(14.0)
+    recs = (stream("a", t, xyz, st, seed=1)
+            + stream("b", t, xyz, st, pose=pose, clock=812.25, latency=0.045, seed=2, swap=swap))
+    fu = run_fusion([r for r in recs if r.t <= 10.5])
+    deg, mm = pose_error(fu, "b", pose)
+    assert deg < 2.0 and mm < 30.0, (deg, mm)
+    calib = fu.streams["b"].calib
+    assert calib is not None and calib.state == "ok"
+    # b's frames are stamped 25 ms late (its latency): they show the reference's instant 25 ms
+    # before their stamp; little motion here, so the estimate is only rough (docs/fusion.md)
+    assert -0.05 < calib.lag < 0.0, calib.lag
+
+
+def test_outlier_joints_are_rejected() -> None:
+    t, xyz, st = clip(12.0)
+    recs = stream("a", t, xyz, st, seed=3)
+    b = stream("b", t, xyz, st, pose=B_POSE, clock=5.0, seed=4)
+    rng = np.random.default_rng(5)
+    spoiled = []
+    for rec in b:  # a glitching hand, still reported tracked, in a third of the frames
+        fr = frame.parse(rec.payload)
+        body = fr.bodies[0]
+        assert body.xyz is not None
+        x = body.xyz.copy()
+        if rng.random() < 0.3:
+            x[[7, 21, 22]] += rng.normal(0.0, 0.5, 3)
+        spoiled.append(Record(rec.t, rec.topic, frame.serialize(
+            Frame(fr.seq, fr.t, (Body(body.id, x, body.state),))).decode()))
+    deg, mm = pose_error(run_fusion(recs + spoiled), "b", B_POSE)
+    assert deg < 2.0 and mm < 30.0, (deg, mm)
+
+
+def test_a_moved_sensor_is_noticed_and_recalibrated() -> None:
+    t, xyz, st = clip(40.0)
+    moved = Pose(rot("y", 12.0) @ B_POSE.rotation, B_POSE.translation + np.array([0.2, 0, -0.1]))
+    recs = (stream("a", t, xyz, st, seed=6)
+            + stream("b", t, xyz, st, pose=B_POSE, clock=-30.0, seed=7, bump=(15.0, moved)))
+    fu = run_fusion([r for r in recs if r.t < 14.9])
+    assert pose_error(fu, "b", B_POSE)[0] < 2.0
+    fu = run_fusion([r for r in recs if r.t < 15.0 + 30.0])
+    calib = fu.streams["b"].calib
+    assert calib is not None and calib.moves == 1 and calib.state == "ok"
+    deg, mm = pose_error(fu, "b", moved)
+    assert deg < 2.0 and mm < 30.0, (deg, mm)
+
+
+def fused_track(records: list[Record], topic: str = "skeleton/corrected/fused"
+                ) -> list[tuple[float, Frame]]:
+    return [(r.t, frame.parse(r.payload)) for r in records if r.topic == topic]
+
+
+def test_clean_fuses_deterministically_at_60_hz_and_beats_one_sensor() -> None:
+    t, xyz, st = clip(20.0)
+    recs = (stream("a", t, xyz, st, noise=0.01, seed=8)
+            + stream("b", t, xyz, st, pose=B_POSE, clock=99.0, noise=0.01, seed=9))
+    out = list(clean.run(recs, CFG))
+    assert out == list(clean.run(list(reversed(recs)), CFG))  # deterministic, order-free
+    fused = fused_track(out)
+    times = np.array([tau for tau, _ in fused])
+    assert len(fused) > 50 * (times[-1] - times[0])
+    assert np.diff(times).max() < 0.025
+    last = fused[-1][1]
+    assert last.extra["sensors"] == "a,b" and int(last.extra["src"]) > 0
+    assert {b.id for _, f in fused for b in f.bodies} == {"1"}
+
+    def error(topic: str) -> float:
+        errs = []
+        for tau, fr in fused_track(out, topic):
+            if tau < 12.0 or not fr.bodies or fr.bodies[0].xyz is None:
+                continue
+            k = min(round(fr.t / t[1]), len(t) - 1)  # a's clock, the reference's
+            ok = st[k] == T
+            errs.append(np.linalg.norm(fr.bodies[0].xyz - xyz[k], axis=-1)[ok].mean())
+        return float(np.mean(errs))
+
+    assert error("skeleton/corrected/fused") < 0.95 * error("skeleton/corrected/a")
+    single = list(clean.run([r for r in recs if r.topic.endswith("/a")], CFG))
+    assert not fused_track(single)  # one sensor: no fused stream, its own as before
+
+
+def test_a_joint_hidden_from_one_sensor_follows_the_other() -> None:
+    t, xyz, st = clip(20.0)
+    hidden = st.copy()
+    hidden[:, 4:8] = 0  # a never tracks the left arm (it reports junk at the spine)
+    junk = xyz.copy()
+    junk[:, 4:8] = xyz[:, [1]]
+    recs = (stream("a", t, junk, hidden, seed=10)
+            + stream("b", t, xyz, st, pose=B_POSE, clock=3.0, seed=11))
+    out = fused_track(list(clean.run(recs, CFG)))
+    errs, tracked = [], []
+    for tau, fr in out:
+        if tau > 12.0 and fr.bodies and fr.bodies[0].xyz is not None:
+            k = min(round(fr.t / t[1]), len(t) - 1)
+            errs.append(np.linalg.norm(fr.bodies[0].xyz[4:8] - xyz[k, 4:8], axis=-1).mean())
+            tracked.append(np.isin(fr.bodies[0].state[4:8], (T, F)).mean())
+    assert float(np.mean(errs)) < 0.04
+    # tracked in the fused stream as often as b tracked them
+    assert float(np.mean(tracked)) > 0.95 * float(np.mean(st[:, 4:8] == T))
+
+
+def restored(fu: fuse.Fusion, pose: Pose) -> None:
+    fu.restore({"reference": "a", "sensors": {"b": {
+        "rotation": pose.rotation.tolist(), "translation": pose.translation.tolist(),
+        "residual": 0.02, "age": 5.0}}}, 0.0)
+
+
+def test_two_people_who_cross_keep_their_ids() -> None:
+    t, xyz, st = clip(8.0)
+    n = len(t)
+    walk = np.linspace(-1.2, 1.2, n)[:, None, None] * np.array([1.0, 0.0, 0.0])
+    people = {"p": xyz + walk, "q": xyz[::-1] - walk + np.array([0.0, 0.0, 0.3])}
+    recs: list[Record] = []
+    rng = np.random.default_rng(12)
+    for name, pose, ids, clock in (("a", None, ("1", "2"), 0.0), ("b", B_POSE, ("7", "9"), 40.0)):
+        for k in range(n):
+            bodies = []
+            for bid, who in zip(ids, ("p", "q"), strict=True):
+                x = people[who][k]
+                x = x if pose is None else (x - pose.translation) @ pose.rotation
+                bodies.append(Body(bid, x + rng.normal(0, 0.004, x.shape), st[k]))
+            fr = Frame(k, float(t[k]) + clock, tuple(bodies))
+            recs.append(Record(float(t[k]) + 0.02 + 0.005 * (name == "b"), f"skeleton/raw/{name}",
+                               frame.serialize(fr).decode()))
+    fu = fuse.Fusion(CFG)
+    restored(fu, B_POSE)
+    which: dict[str, set[str]] = {}
+    for rec in sorted(recs, key=lambda r: r.t):
+        name = rec.topic.rsplit("/", 1)[1]
+        fu.push(name, frame.parse(rec.payload), rec.t)
+        for tid, tr in fu.tracks.items():
+            which.setdefault(str(tid), set()).update(f"{s}:{b}" for s, b in tr.links.items())
+    assert which == {"1": {"a:1", "b:7"}, "2": {"a:2", "b:9"}}, which
+
+
+def test_a_sensor_that_drops_out_and_comes_back() -> None:
+    t, xyz, st = clip(24.0)
+    recs = (stream("a", t, xyz, st, seed=13)
+            + stream("b", t, xyz, st, pose=B_POSE, clock=7.0, seed=14, drop=(12.0, 15.0)))
+    out = list(clean.run(recs, CFG))
+    fused = fused_track(out)
+    times = np.array([tau for tau, _ in fused])
+    assert np.diff(times).max() < 0.025  # the fused stream does not stop
+    assert {b.id for _, f in fused for b in f.bodies} == {"1"}  # one person, one id
+    during = [f.extra["sensors"] for tau, f in fused if 13.2 < tau < 14.5]
+    after = [f.extra["sensors"] for tau, f in fused if tau > 18.0]
+    assert set(during) == {"a"} and set(after) == {"a,b"}
+    # and b alone carries the person while a is away
+    recs2 = (stream("a", t, xyz, st, seed=15, drop=(12.0, 15.0))
+             + stream("b", t, xyz, st, pose=B_POSE, clock=7.0, seed=16))
+    fused2 = fused_track(list(clean.run(recs2, CFG)))
+    mid = [f for tau, f in fused2 if 13.2 < tau < 14.5]
+    assert mid and all(f.extra["sensors"] == "b" and f.bodies[0].id == "1" for f in mid)
+
+
+def test_state_survives_a_restart_and_reset_forgets(tmp_path: Path) -> None:
+    t, xyz, st = clip(12.0)
+    recs = stream("a", t, xyz, st, seed=17) + stream("b", t, xyz, st, pose=B_POSE, seed=18)
+    path = tmp_path / "calibration.json"
+    svc = fusion.Fused(CFG, 0.0, path)
+    for rec in sorted(recs, key=lambda r: r.t):
+        svc.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), rec.t)
+    assert svc.changed(20.0)
+    svc.save(20.0, force=True)
+    saved = json.loads(path.read_text())
+    assert saved["reference"] == "a" and saved["sensors"]["b"]["state"] == "ok"
+    again = fusion.Fused(CFG, 100.0, path)
+    assert again.calibration(100.0)["sensors"]["b"]["state"] == "saved"
+    first = sorted(recs, key=lambda r: r.t)[:2]
+    for rec in first:
+        again.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), 100.0 + rec.t)
+    calib = again.fusion.streams["b"].calib
+    assert calib is not None and calib.state == "restored" and calib.usable
+    assert pose_error(again.fusion, "b", B_POSE)[0] < 2.0
+    data = again.control({"action": "reset", "sensor": "b"}, 101.0)
+    assert data["reset"] == ["b"] and data["sensors"]["b"]["state"] == "searching"
+    assert "rotation" not in json.loads(path.read_text())["sensors"]["b"]
+
+
+def test_bad_saved_state_is_ignored(tmp_path: Path) -> None:
+    path = tmp_path / "calibration.json"
+    path.write_text('{"reference": "a", "sensors": {"b": {"rotation": [[2, 0, 0]]}}}')
+    svc = fusion.Fused(CFG, 0.0, path)
+    t, xyz, st = clip(1.0)
+    for rec in stream("a", t, xyz, st) + stream("b", t, xyz, st, pose=B_POSE):
+        svc.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), rec.t)
+    assert svc.calibration(2.0)["sensors"]["b"]["state"] == "searching"
+    path.write_text("not json")
+    assert fusion.Fused(CFG, 0.0, path).calibration(0.0)["sensors"] == {}
+
+
+def test_fusion_config() -> None:
+    cfg = config.from_dict({"fusion": {"sensors": ["k2", "k1"], "name": "all"}})
+    assert cfg.fusion.sensors == ("k2", "k1") and cfg.fusion.enabled
+    fu = fuse.Fusion(cfg)
+    assert fu.reference == "k2" and not fu.wants("k3") and fu.wants("k1")
+    with pytest.raises(ConfigError, match=r"fusion\.sensors"):
+        config.from_dict({"fusion": {"sensors": [1]}})
+    assert 'sensors = []' in config.example()
+    off = config.from_dict({"fusion": {"enabled": False}})
+    t, xyz, st = clip(3.0)
+    recs = stream("a", t, xyz, st) + stream("b", t, xyz, st, pose=B_POSE)
+    assert not fused_track(list(clean.run(recs, off)))
+
+
+@pytest.mark.skipif(report.shared_data() is None, reason="needs ../shared/data (CMU mocap)")
+def test_simulated_walk_side_on_targets() -> None:
+    from edge.eval import bvh
+
+    motion = bvh.load(report.shared_data() / "mocap" / "cmu_bvh" / "cmu_01_01.bvh")  # type: ignore[operator]
+    world = bvh.kinect_joints(motion)[: int(12.0 / motion.dt)]
+    sc = multi.scene(world, motion.dt, [multi.View("a"), multi.View(
+        "b", azimuth=90.0, latency=0.04, clock=321.0)], seed=5)
+    fu = fuse.Fusion(CFG)
+    first = sc.records[0].t
+    for rec in sc.records:
+        if rec.t > first + 10.0:
+            break
+        fu.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), rec.t)
+    deg, mm = pose_error(fu, "b", sc.extrinsic["b"])
+    assert deg < 2.0 and mm < 30.0, (deg, mm)
+
+
+# -- live -------------------------------------------------------------------------------------
+def publish_scene(client: PahoClient, records: list[Record], seconds: float) -> None:
+    """Publish records at their arrival times (shifted to now) for at most ``seconds``."""
+    start = time.monotonic()
+    t0 = records[0].t
+    for rec in records:
+        wait = start + (rec.t - t0) - time.monotonic()
+        if rec.t - t0 > seconds:
+            break
+        if wait > 0:
+            time.sleep(wait)
+        client.publish(rec.topic, rec.payload)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_live_two_sensors_give_a_fused_stream(backend: str,
+                                              broker_factory: Callable[..., BrokerProcess],
+                                              mqtt_client: Callable[..., PahoClient],
+                                              tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("EDGE_STATE_DIR", str(tmp_path / "state"))
+    # an open broker whatever this machine's /etc/edge holds
+    broker = broker_factory(backend, users_file=str(tmp_path / "no-users"))
+    d = start_daemon(broker, tmp_path, '[fusion]\nreference = "a"\n')
+    t, xyz, st = clip(20.0)
+    recs = sorted(stream("a", t, xyz, st, seed=19)
+                  + stream("b", t, xyz, st, pose=B_POSE, clock=55.0, seed=20),
+                  key=lambda r: r.t)
+    sub = mqtt_client(broker)
+    sub.subscribe("skeleton/corrected/fused")
+    cal_sub = mqtt_client(broker)
+    cal_sub.subscribe("edge/calibration")
+    pub = mqtt_client(broker)
+    th = threading.Thread(target=publish_scene, args=(pub, recs, 19.0), daemon=True)
+    th.start()
+    hp = ["--host", broker.host, "--port", str(broker.port)]
+    try:
+        try:
+            wait_for(sub, "skeleton/corrected/fused", timeout=20.0)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}\n{d.log()}") from None
+        deadline = time.monotonic() + 15.0
+        cal: dict[str, Any] = {}
+        while time.monotonic() < deadline:  # calibrated within seconds of data
+            cal = json.loads(wait_for(cal_sub, "edge/calibration", timeout=15.0))
+            if cal["sensors"].get("b", {}).get("state") == "ok":
+                break
+        assert cal["reference"] == "a" and cal["sensors"]["b"]["state"] == "ok", cal
+        got = collect(sub, 1.5, "skeleton/corrected/fused")
+        frames = [frame.parse(p) for _, p in got]
+        assert len(frames) >= 0.6 * 60 * 1.5, d.log()  # 60 Hz, with room for a loaded machine
+        assert frames[-1].extra["sensors"] == "a,b" and frames[-1].bodies[0].id == "1"
+        res = CliRunner().invoke(cli, ["calibrate", *hp, "--show"])
+        assert res.exit_code == 0 and "b: ok" in res.output, res.output
+        res = CliRunner().invoke(cli, ["status", *hp])
+        assert "calibration b: ok" in res.output, res.output
+        res = CliRunner().invoke(cli, ["calibrate", *hp, "--reset", "b"])
+        assert res.exit_code == 0 and "reset: b" in res.output, res.output
+        assert "b: searching" in res.output, res.output
+    finally:
+        th.join(25.0)
+        assert d.stop() == 0, d.log()
+    saved = json.loads((tmp_path / "state" / "calibration.json").read_text())
+    assert saved["reference"] == "a" and "b" in saved["sensors"]
