@@ -407,3 +407,20 @@ def test_live_two_sensors_give_a_fused_stream(backend: str,
         assert d.stop() == 0, d.log()
     saved = json.loads((tmp_path / "state" / "calibration.json").read_text())
     assert saved["reference"] == "a" and "b" in saved["sensors"]
+
+
+@pytest.mark.skipif(report.shared_data() is None, reason="needs ../shared/data (CMU mocap)")
+def test_eval_reports_calibration_and_fused_accuracy() -> None:
+    from edge.eval import fusion as fusion_eval
+
+    spec = fusion_eval.default_specs(report.shared_data(), quick=True)[0]
+    spec = fusion_eval.MultiSpec(spec.name, spec.bvh, spec.views, spec.seed, 12.0)
+    sc = fusion_eval.build(spec)
+    cal = fusion_eval.calibration_rows(sc, spec, config.Config())
+    assert cal["b"]["deg_10s"] < 2.0 and cal["b"]["converge_s"] < 10.0, cal
+    acc = fusion_eval.accuracy_rows(sc, spec, config.Config())
+    assert {"edge fused", "edge a alone", "edge b alone", "hold a"} <= set(acc)
+    err, hidden = fusion_eval.ratios(acc)
+    assert err < 1.0 and hidden < 0.9, (err, hidden)
+    text = fusion_eval.render([(spec, cal, acc)])
+    assert "| edge fused |" in text and "fused / better single sensor" in text

@@ -158,6 +158,7 @@ class Evaluation:
     outputs: dict[str, list[Record]] = dataclasses.field(default_factory=dict)
     example: Clip | None = None
     cost: dict[str, float] = dataclasses.field(default_factory=dict)
+    multi: str = ""  # the several-sensors section (edge.eval.fusion), Markdown
 
 
 def _quiet(_message: str) -> None:
@@ -270,6 +271,8 @@ def render(ev: Evaluation) -> str:
     if ev.cost:
         parts.append(f"Per-frame cost, one body, 25 joints: push {ev.cost['push_us']:.0f} µs, "
                      f"tick {ev.cost['tick_us']:.0f} µs (CPU time, best of 3).")
+    if ev.multi:
+        parts.append(ev.multi.strip())
     return "\n\n".join(parts) + "\n"
 
 
@@ -292,6 +295,9 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
             evaluate_real(ev, recordings, cfg)
     if ev.example is not None:
         ev.cost = measure_cost(ev.example, cfg)
+    from edge.eval import fusion as fusion_eval
+
+    ev.multi = fusion_eval.run(data, cfg, quick, log)  # several sensors (docs/fusion.md)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(render(ev))
     if plots and ev.example is not None:
