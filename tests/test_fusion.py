@@ -20,7 +20,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import BACKENDS, BrokerProcess, PahoClient
+from paho.mqtt import client as paho
+from paho.mqtt.enums import CallbackAPIVersion
 from test_daemon import collect, start_daemon, wait_for
+from test_viewer import Appliance, Page, appliance, browser, page  # noqa: F401 - fixtures
+from test_viewer import info as viewer_info
 
 import edge
 from edge import config, fusion, importers
@@ -424,3 +428,38 @@ def test_eval_reports_calibration_and_fused_accuracy() -> None:
     assert err < 1.0 and hidden < 0.9, (err, hidden)
     text = fusion_eval.render([(spec, cal, acc)])
     assert "| edge fused |" in text and "fused / better single sensor" in text
+
+
+# -- the viewer -------------------------------------------------------------------------------
+def test_viewer_draws_each_frustum_and_the_fused_stream(
+        appliance: Appliance, page: Page) -> None:  # noqa: F811 - fixtures from test_viewer
+    c = paho.Client(CallbackAPIVersion.VERSION2, client_id="test-calibration")
+    c.connect("127.0.0.1", appliance.tcp)
+    c.loop_start()
+    base = viewer_info(appliance.tcp, appliance.ws, appliance.http)
+    with_cal = json.loads(json.dumps(base))
+    with_cal["topics"]["calibration"] = "edge/calibration"
+    cal = {"reference": "kinect", "name": "fused", "sensors": {
+        "kinect": {"state": "reference", "rotation": np.eye(3).tolist(),
+                   "translation": [0.0, 0.0, 0.0]},
+        "k1": {"state": "ok", "rotation": rot("y", 90.0).tolist(),
+               "translation": [2.0, 0.0, 2.5], "residual": 0.02, "age": 3.0}}}
+    try:
+        c.publish("edge/info", json.dumps(with_cal), qos=1, retain=True).wait_for_publish(5)
+        c.publish("edge/calibration", json.dumps(cal), qos=1, retain=True).wait_for_publish(5)
+        page.page.goto(appliance.url)
+        page.wait("d.frustums === '2'")
+        _t, xyz, st = clip(3.0)
+        for k in range(90):  # the fused stream, 60 Hz for 1.5 s
+            fr = Frame(k, k / 60.0, (Body("1", xyz[k % len(xyz)], st[k % len(st)]),),
+                       {"src": str(k), "sensors": "k1,kinect"})
+            c.publish("skeleton/corrected/fused", frame.serialize(fr))
+            time.sleep(1 / 60.0)
+        rows = page.sensors()
+        assert "fused" in rows and rows["fused"]["bodies"] == "1", rows
+        assert not page.errors, page.errors
+    finally:
+        c.publish("edge/info", json.dumps(base), qos=1, retain=True).wait_for_publish(5)
+        c.publish("edge/calibration", b"", qos=1, retain=True).wait_for_publish(5)
+        c.loop_stop()
+        c.disconnect()

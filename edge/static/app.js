@@ -18,6 +18,8 @@ const BONE_COLOR = '#9ca3af';
 const STALE_MS = 1000; // a stream silent this long is no longer drawn
 const RATE_WINDOW_MS = 2000; // rates are measured over this window
 const OVERLAY_MS = 250; // DOM overlay refresh period
+const FUSED_COLOR = '#22c55e'; // the fused stream's bones
+const FRUSTUM_DEPTH = 0.6; // m: how deep each sensor's field-of-view pyramid is drawn
 const BESIDE_GAP = 0.8; // "beside": the raw bodies go this far right of the corrected ones, m
 const JOINT_R = 0.03, BONE_R = 0.012, RAW_SCALE = 0.6; // m
 
@@ -78,6 +80,7 @@ const state = {
   beside: false,
   paused: false, // keep drawing the frames shown, ignore newer ones (rates still update)
   floor: null, // display floor height in camera space, m (the lowest foot, smoothed)
+  calibration: null, // retained edge/calibration: {reference, name, sensors: {name: pose}}
 };
 
 function sensor(name) {
@@ -109,6 +112,7 @@ function wantedTopics() {
   const topics = state.info && state.info.topics;
   if (topics) {
     if (topics.status) want.add(topics.status);
+    if (topics.calibration) want.add(topics.calibration);
     want.add(topics.corrected);
     if (state.raw && topics.raw_mirror) want.add(topics.raw_mirror);
   }
@@ -151,6 +155,15 @@ function onMessage(topic, payload) {
     } catch {
       state.status = null;
     }
+    return;
+  }
+  if (topic === topics.calibration) {
+    try {
+      state.calibration = JSON.parse(decoder.decode(payload));
+    } catch {
+      state.calibration = null;
+    }
+    frustumsDirty = true;
     return;
   }
   let m = state.patterns.raw && topic.match(state.patterns.raw);
@@ -388,19 +401,23 @@ function tick() {
   for (const [name, s] of [...state.sensors.entries()].sort()) {
     const live = s.corrected.age(now) < STALE_MS;
     const frame = live ? s.corrected.latest(state.topologies) : null;
-    const bodies = frame ? frame.bodies.filter((b) => !b.lost) : [];
+    const pose = calibrated(name);
+    const bodies = frame ? frame.bodies.filter((b) => !b.lost).map((b) => placed(b, pose)) : [];
     rows.push({ name, s, frame, bodies, live });
     drawn.push(...bodies.map((b) => ({ name, frame, body: b })));
     if (state.raw && s.raw.age(now) < STALE_MS) {
       const rf = s.raw.latest(state.topologies);
       for (const b of rf ? rf.bodies : []) {
-        if (!b.lost) raws.push({ name, frame: rf, body: b });
+        if (!b.lost) raws.push({ name, frame: rf, body: placed(b, pose) });
       }
     }
   }
   updateFloor(drawn.map((d) => d.body));
   if (!framed && drawn.length && controls) frame(drawn);
-  for (const d of drawn) draw(`c/${d.name}/${d.body.id}`, d.frame.topo, d.body, false, used, 0);
+  for (const d of drawn) {
+    draw(`c/${d.name}/${d.body.id}`, d.frame.topo, d.body, false, used, 0, d.name === fusedName());
+  }
+  drawFrustums();
   const dx = state.beside ? besideOffset(drawn, raws) : 0;
   for (const d of raws) draw(`r/${d.name}/${d.body.id}`, d.frame.topo, d.body, true, used, dx);
   for (const [key, view] of views) {
@@ -461,7 +478,7 @@ function maxX(body) {
   return v;
 }
 
-function draw(key, topoName, body, raw, used, dx) {
+function draw(key, topoName, body, raw, used, dx, fused = false) {
   used.add(key);
   if (!scene) return;
   const topo = state.topologies[topoName];
@@ -472,10 +489,86 @@ function draw(key, topoName, body, raw, used, dx) {
       view.dispose();
     }
     view = new BodyView(topo, raw);
+    if (fused) view.bones.material = fusedBoneMaterial;
     views.set(key, view);
     scene.add(view.group);
   }
   view.update(body, state.floor || 0, dx);
+}
+
+// ---- several sensors: each in the reference space, its frustum, the fused stream ----------
+
+const fusedBoneMaterial = new THREE.MeshLambertMaterial({ color: FUSED_COLOR });
+const frustumMaterial = new THREE.LineBasicMaterial({ color: '#9ca3af' });
+let frustums = null; // THREE.Group of one frustum per calibrated sensor
+let frustumsDirty = false;
+let frustumFloor = null;
+
+function fusedName() {
+  return (state.calibration && state.calibration.name) || 'fused';
+}
+
+/** A sensor's pose in the reference space ({R: 9 numbers row-major, t: 3}), or null for the
+ * reference, the fused stream and sensors not calibrated yet. */
+function calibrated(name) {
+  const c = state.calibration && state.calibration.sensors && state.calibration.sensors[name];
+  if (!c || !c.rotation || !c.translation || name === state.calibration.reference) return null;
+  if (c.state !== 'ok' && c.state !== 'restored') return null;
+  return { R: c.rotation.flat(), t: c.translation };
+}
+
+/** The body moved into the reference camera space by ``pose`` (x_ref = R x + t). */
+function placed(body, pose) {
+  if (!pose) return body;
+  const { R, t } = pose;
+  const xyz = new Float64Array(body.xyz.length);
+  for (let j = 0; j < xyz.length; j += 3) {
+    const x = body.xyz[j], y = body.xyz[j + 1], z = body.xyz[j + 2];
+    xyz[j] = R[0] * x + R[1] * y + R[2] * z + t[0];
+    xyz[j + 1] = R[3] * x + R[4] * y + R[5] * z + t[1];
+    xyz[j + 2] = R[6] * x + R[7] * y + R[8] * z + t[2];
+  }
+  return { ...body, xyz };
+}
+
+/** One wire pyramid per sensor of the calibration: apex at the sensor, 70°×60° field of view,
+ * FRUSTUM_DEPTH m deep, in display space (x and z turned, floor at 0). */
+function drawFrustums() {
+  const floor = state.floor || 0;
+  if (!scene || (!frustumsDirty && frustumFloor === floor)) return;
+  frustumsDirty = false;
+  frustumFloor = floor;
+  if (frustums) {
+    scene.remove(frustums);
+    frustums.traverse((o) => o.geometry && o.geometry.dispose());
+  }
+  frustums = new THREE.Group();
+  const sensors = (state.calibration && state.calibration.sensors) || {};
+  let n = 0;
+  for (const [name, c] of Object.entries(sensors)) {
+    if (!c.rotation || !c.translation || (c.state !== 'ok' && c.state !== 'restored' &&
+                                          c.state !== 'reference')) continue;
+    const R = c.rotation.flat(), t = c.translation, d = FRUSTUM_DEPTH;
+    const toDisplay = (x, y, z) => {
+      const X = R[0] * x + R[1] * y + R[2] * z + t[0];
+      const Y = R[3] * x + R[4] * y + R[5] * z + t[1];
+      const Z = R[6] * x + R[7] * y + R[8] * z + t[2];
+      return [-X, Y - floor, -Z];
+    };
+    const apex = toDisplay(0, 0, 0);
+    const corners = [[1, 1], [-1, 1], [-1, -1], [1, -1]].map(([a, b]) =>
+      toDisplay(a * 0.7 * d, b * 0.58 * d, d));
+    const pts = [];
+    corners.forEach((p, k) => pts.push(...apex, ...p, ...p, ...corners[(k + 1) % 4]));
+    const geom = new THREE.BufferGeometry();
+    geom.setAttribute('position', new THREE.Float32BufferAttribute(pts, 3));
+    const lines = new THREE.LineSegments(geom, frustumMaterial);
+    lines.name = `frustum/${name}`;
+    frustums.add(lines);
+    n++;
+  }
+  overlay.dataset.frustums = String(n);
+  scene.add(frustums);
 }
 
 function updateOverlay(now, rows, drawn, rawBodies) {
