@@ -37,18 +37,21 @@ Mask = npt.NDArray[np.bool_]
 MIN_FRAMES = 60  # co-observed frames before a pose is used (3 s at 20 Hz)
 MIN_JOINTS = 6  # co-tracked joints for a frame to count
 MAX_FRAMES = 1200  # newest co-observations kept (a minute at 20 Hz)
-HYPOTHESES = 24  # RANSAC frames tried (× 2 labellings)
-SCORE_FRAMES = 240  # frames a hypothesis is scored on
-FIT_FRAMES = 600  # frames the refinement uses
+HYPOTHESES = 16  # RANSAC frames tried (× 2 labellings)
+SCORE_FRAMES = 120  # frames a hypothesis is scored on
+FIT_FRAMES = 300  # frames the refinement uses
 INLIER = 0.10  # m: a joint this close under a hypothesis is an inlier
 OUTLIER = 0.25  # m: the refinement ignores a joint further off
 SCALE = 0.04  # m: Cauchy scale of the refinement
 GOOD = 0.08  # m: a pose whose median residual is below this is "ok"
 SOLVE_EVERY = 1.0  # s between solves while converging
-REFINE_EVERY = 5.0  # s between refinements once ok
+REFINE_EVERY = 2.0  # s between refinements once ok
 MOVED_RESIDUAL = 0.12  # m: a frame residual above this (and 3× the pose's) is suspect
 MOVED_FOR = 2.0  # s of suspect frames that mean the sensor was moved
 SMOOTH = 0.5  # s: time constant of the running frame residual
+# how much each joint group counts in the fit: the trunk is where two views agree best, hands
+# and feet glitch and flicker most
+GROUP_WEIGHT = {"torso": 1.0, "head": 1.0, "arm": 0.6, "hand": 0.2, "leg": 0.6, "foot": 0.3}
 MAX_LAG = 0.25  # s: the largest time lag between two sensors' frames that is estimated
 
 
@@ -105,6 +108,7 @@ class Calibration:
     def __init__(self, topo: Topology, seed: int = 0) -> None:
         J = topo.n_joints
         self.mirror = mirror_index(topo)
+        self.weight = np.array([GROUP_WEIGHT.get(g, 0.5) for g in topo.group])
         self.seed = seed
         self.ref = np.zeros((MAX_FRAMES, J, 3))
         self.obs = np.zeros((MAX_FRAMES, J, 3))
@@ -227,7 +231,7 @@ class Calibration:
         r, t = kabsch(obs[m], self.ref[k][m], np.ones(int(m.sum())))
         return Pose(r, t)
 
-    def _refine(self, pose: Pose, rows: npt.NDArray[np.intp], rounds: int = 6
+    def _refine(self, pose: Pose, rows: npt.NDArray[np.intp], rounds: int = 4
                 ) -> tuple[Pose, float, int]:
         residual, used = math.nan, 0
         lag = self.lag
@@ -242,7 +246,7 @@ class Calibration:
             ok = dist < OUTLIER
             if int(ok.sum()) < MIN_JOINTS:
                 break
-            w = 1.0 / (1.0 + (dist[ok] / SCALE) ** 2)
+            w = np.broadcast_to(self.weight, dist.shape)[ok] / (1.0 + (dist[ok] / SCALE) ** 2)
             r, t = kabsch(obs[ok] - lag * vel[ok], self.ref[rows][ok], w)
             pose = Pose(r, t)
             residual, used = float(np.median(dist[ok])), int(ok.sum())
