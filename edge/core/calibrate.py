@@ -159,7 +159,8 @@ class Calibration:
         self.n = min(self.n + 1, MAX_FRAMES)
         self.added += 1
         due = REFINE_EVERY if self.state == "ok" else SOLVE_EVERY
-        if self.n >= MIN_FRAMES and now - self.solved_at >= due:
+        waiting = self.suspect and self.state != "moved"  # moved or not: let _watch decide
+        if self.n >= MIN_FRAMES and now - self.solved_at >= due and not waiting:
             self.solve(now)
 
     def frame_residual(self, ref: Array, obs: Array, both: Mask, swapped: Mask) -> float:
@@ -246,16 +247,19 @@ class Calibration:
             ok = dist < OUTLIER
             if int(ok.sum()) < MIN_JOINTS:
                 break
-            w = np.broadcast_to(self.weight, dist.shape)[ok] / (1.0 + (dist[ok] / SCALE) ** 2)
+            robust = 1.0 / (1.0 + (dist[ok] / SCALE) ** 2)
+            w = np.broadcast_to(self.weight, dist.shape)[ok] * robust
             r, t = kabsch(obs[ok] - lag * vel[ok], self.ref[rows][ok], w)
             pose = Pose(r, t)
             residual, used = float(np.median(dist[ok])), int(ok.sum())
-            # the lag: x_ref ≈ R (x − lag v) + t, least squares in lag given R, t
+            # the lag: x_ref ≈ R (x − lag v) + t, least squares in lag given R, t (every joint
+            # counts: the moving ones, hands and feet often, tell the lag)
             rv = vel[ok] @ r.T
             res = pose.apply(obs[ok]) - self.ref[rows][ok]
-            den = float((w * (rv * rv).sum(-1)).sum())
+            den = float((robust * (rv * rv).sum(-1)).sum())
             if den > 1e-3 * len(w):  # enough motion to tell
-                lag = min(max(float((w * (res * rv).sum(-1)).sum()) / den, -MAX_LAG), MAX_LAG)
+                lag = min(max(float((robust * (res * rv).sum(-1)).sum()) / den, -MAX_LAG),
+                          MAX_LAG)
         self.lag = lag
         d, ds = self._distances(pose, rows, lag)
         best = np.minimum(d, ds)
