@@ -19,8 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from edge import config
 from edge.core import clean, frame, fuse
 from edge.core.recording import Record
@@ -175,13 +173,11 @@ def render(results: list[tuple[MultiSpec, dict[str, dict[str, float]],
             lines.append(f"| {name} | {_fmt(r['err_mm'])} | {_fmt(r['tracked_mm'])} | "
                          f"{_fmt(r['hidden_mm'])} | {_fmt(r['jitter_mm'])} | "
                          f"{_fmt(r['rate_hz'])} | {_fmt(r['max_gap_ms'])} |")
-        singles = [r for n, r in acc.items() if n.endswith(" alone")]
-        if singles:
-            best = min(singles, key=lambda r: r["err_mm"])
-            besth = min(singles, key=lambda r: r["hidden_mm"])
-            f = acc["edge fused"]
-            lines += ["", f"fused / better single sensor: error {f['err_mm'] / best['err_mm']:.2f}"
-                      f", hidden-joint error {f['hidden_mm'] / besth['hidden_mm']:.2f}"]
+        if any(n.endswith(" alone") for n in acc):
+            err, hidden = ratios(acc, spec.views[0].name)
+            lines += ["", f"fused / better single sensor: error {err:.2f}; hidden-joint error "
+                      f"(joints the reference did not track) / the reference alone's: "
+                      f"{hidden:.2f}"]
         parts.append("\n".join(lines))
     return "\n\n".join(parts) + "\n"
 
@@ -198,10 +194,11 @@ def run(data: Path | None, cfg: config.Config, quick: bool = False,
     return render(results) if results else ""
 
 
-def ratios(acc: dict[str, dict[str, float]]) -> tuple[float, float]:
-    """(fused / better single error, fused / better single hidden-joint error)."""
+def ratios(acc: dict[str, dict[str, float]], reference: str = "a") -> tuple[float, float]:
+    """(fused error / the better single sensor's, fused hidden-joint error / the reference
+    alone's on the same joints: those the reference did not track)."""
     singles = [r for n, r in acc.items() if n.endswith(" alone")]
     f = acc["edge fused"]
-    return (f["err_mm"] / min(r["err_mm"] for r in singles),
-            f["hidden_mm"] / min(float(np.nan_to_num(r["hidden_mm"], nan=np.inf))
-                                 for r in singles))
+    ref = acc.get(f"edge {reference} alone")
+    hidden = f["hidden_mm"] / ref["hidden_mm"] if ref is not None else math.nan
+    return f["err_mm"] / min(r["err_mm"] for r in singles), hidden
