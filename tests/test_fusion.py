@@ -2,7 +2,7 @@
 
 The scenes come from a real recording (a bundled MSR Labanotation clip, played forwards then
 backwards so it runs long enough) seen by a second sensor at a known rigid pose, with
-independent noise, its own clock and latency; ``edge.eval.multi`` adds simulated walking
+independent noise, its own clock and latency; ``edge.eval.views`` adds simulated walking
 scenes when the shared mocap is there.
 """
 
@@ -34,7 +34,8 @@ from edge.core.calibrate import Pose, angle_deg, kabsch, mirror_index
 from edge.core.frame import Body, F, Frame, T
 from edge.core.recording import Record
 from edge.errors import ConfigError
-from edge.eval import multi, report
+from edge.eval import report
+from edge.eval import views as multi
 
 DATA = Path(edge.__file__).parent / "data"
 CFG = config.from_dict({"fusion": {"reference": "a"}})

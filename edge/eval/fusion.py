@@ -1,6 +1,6 @@
 """``edge eval``'s multi-sensor part: calibration and fused accuracy on simulated scenes.
 
-Each scene (``edge.eval.multi``) is the same mocap seen by two or three simulated Kinects 60–120°
+Each scene (``edge.eval.views``) is the same mocap seen by two or three simulated Kinects 60–120°
 apart, with independent noise, their own clocks and latencies, one mounted upside-down in one
 scene and one knocked mid-recording in another. Reported per scene:
 
@@ -22,7 +22,8 @@ from pathlib import Path
 from edge import config
 from edge.core import clean, frame, fuse
 from edge.core.recording import Record
-from edge.eval import baselines, bvh, metrics, multi
+from edge.eval import baselines, bvh, metrics
+from edge.eval import views as multi
 
 ROT_OK, MM_OK = 2.0, 30.0
 
