@@ -47,6 +47,8 @@ STALE = 0.15  # s: a sensor's measurement older than this is not fused
 MAX_AHEAD = 0.1  # s: longest extrapolation of a measurement
 STATE_WEIGHT = {T: 1.0, I: 0.1, N: 1e-4}
 FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
+FACING_GAIN = 0.2  # per frame: how fast the facing agreement follows
+FACING_SWITCH = 0.25  # the agreement beyond which a body's labelling is taken as mirrored
 SWAP_MARGIN = 0.02  # m: a labelling must fit this much better to replace the other
 ASSOC = 0.6  # m: a body this close to a track (torso centres) joins it
 SPLIT = 0.9  # m: a linked body this far from the track's other sensors leaves it
@@ -70,6 +72,8 @@ class Seen:
     side: Array | None = None  # (J,) visibility weight from how side-on the body is
     prev: tuple[Array, States, float] | None = None  # the measurement before (own space)
     arrived: float = 0.0
+    agree: float = 0.0  # how well the labels' facing agrees with the feet's (−1…1), this frame
+    feet: float = 0.0  # how much that is worth (0: the feet not seen)
 
 
 @dataclass
@@ -97,6 +101,7 @@ class Track:
     centre: Array | None = None
     xyz: Array | None = None  # the last fused measurement
     swap: dict[str, bool] = field(default_factory=dict)  # sensor → its left and right swapped
+    facing: float = 0.0  # running agreement of the track's labels with the feet (−1…1)
 
 
 class Fusion:
@@ -111,6 +116,9 @@ class Fusion:
         self.origin_j, self.up_j = fj[0], fj[1]
         ix = self.topo.index
         self.shoulders = (ix.get("ShoulderLeft", fj[2]), ix.get("ShoulderRight", fj[3]))
+        self.feet = [(ix[a], ix[f]) for a, f in (("AnkleLeft", "FootLeft"),
+                                                 ("AnkleRight", "FootRight"))
+                     if a in ix and f in ix]
         self.streams: dict[str, Stream] = {}
         self.reference = cfg.fusion.reference or (cfg.fusion.sensors[0] if cfg.fusion.sensors
                                                   else "")
@@ -202,6 +210,7 @@ class Fusion:
                 self._noise(seen.var, old.prev, (old.raw, old.state, old.t), (raw, st, t))
             seen.prev = (old.raw, old.state, old.t) if old is not None else None
             seen.side = self._side(raw)
+            self._facing(seen)
             if pose is not None or s.calib is None:
                 seen.xyz = raw.copy() if pose is None else pose.apply(raw)
                 seen.v = np.zeros_like(raw)
@@ -231,6 +240,32 @@ class Fusion:
         sample = np.minimum(sample, 9.0 * var)  # a glitch moves the estimate only so far
         var[ok] += NOISE_GAIN * (sample[ok] - var[ok])
         np.clip(var, 1e-6, 0.05 ** 2, out=var)
+
+    def _facing(self, seen: Seen) -> None:
+        """Does the labelling look mirrored? A Kinect that sees a person's back labels them as
+        if they faced it; the feet (ankle → foot, whatever their labels) still point the way the
+        person faces. ``agree`` < 0: mirrored, ``feet`` its weight (the feet seen)."""
+        x, st = seen.raw, seen.state
+        feet = np.zeros(3)
+        seen_feet = 0
+        for ankle, foot in self.feet:
+            if st[ankle] == T and st[foot] == T:
+                feet += x[foot] - x[ankle]
+                seen_feet += 1
+        up = x[self.up_j] - x[self.origin_j]
+        across = x[self.shoulders[1]] - x[self.shoulders[0]]
+        nu = float(np.linalg.norm(up))
+        if nu < 1e-6 or not feet.any() or st[self.shoulders[0]] != T or (
+                st[self.shoulders[1]] != T):
+            return
+        up /= nu
+        forward = np.cross(up, across)  # the way the labels say the chest faces
+        feet -= (feet @ up) * up
+        nf, nw = float(np.linalg.norm(feet)), float(np.linalg.norm(forward))
+        if nf < 0.03 or nw < 1e-6:
+            return
+        seen.agree = float(forward @ feet) / (nf * nw)
+        seen.feet = seen_feet / 2.0
 
     def _side(self, raw: Array) -> Array:
         """(J,) visibility: 1 facing the sensor (or the back to it); side-on, the joints on the
@@ -372,13 +407,21 @@ class Fusion:
         for tr in self.tracks.values():
             bid2 = tr.links.get(s.name)
             seen2 = s.bodies.get(bid2) if bid2 is not None else None
-            if seen2 is None or seen2.xyz is None or s.calib is None:
-                continue  # the reference's labels are the fused stream's
-            target = self._others(tr, s.name)
-            if target is None:
-                target = tr.xyz
-            if target is not None:
-                tr.swap[s.name] = self._swapped(seen2, target, tr.swap.get(s.name, False))
+            if seen2 is None or seen2.xyz is None:
+                continue
+            # this sensor's labels against the track's (positions), then the track's own
+            # labels against everyone's feet: flipped when they say the track is mirrored
+            if tr.xyz is not None:
+                tr.swap[s.name] = self._swapped(seen2, tr.xyz, tr.swap.get(s.name, False))
+            swap = tr.swap.setdefault(s.name, False)
+            if seen2.feet > 0:
+                evidence = -seen2.agree if swap else seen2.agree
+                tr.facing += FACING_GAIN * seen2.feet * (evidence - tr.facing)
+                if tr.facing < -FACING_SWITCH:
+                    tr.swap = {n: not v for n, v in tr.swap.items()}
+                    tr.facing = -tr.facing
+                    if tr.xyz is not None:
+                        tr.xyz = tr.xyz[self.mirror]
 
     def _swapped(self, seen: Seen, last: Array, was: bool) -> bool:
         """Whether this sensor labels the body's left and right the other way round from the

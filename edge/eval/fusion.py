@@ -18,7 +18,10 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 from edge import config
 from edge.core import clean, frame, fuse
 from edge.core.recording import Record
@@ -203,3 +206,70 @@ def ratios(acc: dict[str, dict[str, float]], reference: str = "a") -> tuple[floa
     ref = acc.get(f"edge {reference} alone")
     hidden = f["hidden_mm"] / ref["hidden_mm"] if ref is not None else math.nan
     return f["err_mm"] / min(r["err_mm"] for r in singles), hidden
+
+
+# -- the sim branch's standard scenes (edge.eval.multi) ---------------------------------------
+def _pose4(pose: Pose) -> npt.NDArray[np.float64]:
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = pose.rotation, pose.translation
+    return out
+
+
+def standard_calibration(scene: Any, cfg: config.Config) -> dict[str, dict[str, float]]:
+    """Calibration of every non-reference sensor of an ``edge.eval.multi`` scene: error 10 s
+    after its first frame, time until it stays within 2° and 30 mm, and back after a bump."""
+    fu = fuse.Fusion(config.with_overrides(cfg, {"fusion.reference": scene.reference}))
+    first: dict[str, float] = {}
+    track: dict[str, list[tuple[float, float, float]]] = {}
+    for rec in scene.records:
+        name = rec.topic.rsplit("/", 1)[1]
+        first.setdefault(name, rec.t)
+        fu.push(name, frame.parse(rec.payload), rec.t)
+        s = fu.streams.get(name)
+        if s is None or s.calib is None:
+            continue
+        if s.calib.pose is not None and s.calib.usable:
+            deg, mm = scene.calibration_error(name, _pose4(s.calib.pose), rec.t)
+        else:
+            deg, mm = math.inf, math.inf
+        track.setdefault(name, []).append((rec.t, deg, mm))
+    rows: dict[str, dict[str, float]] = {}
+    for name, points in track.items():
+        t0 = first[name]
+        times = [p[0] for p in points]
+        ok = [p[1] < ROT_OK and p[2] < MM_OK for p in points]
+        at10 = next((p for p in points if p[0] >= t0 + 10.0), points[-1])
+        bump = scene.rig(name).bump
+        end = bump.t if bump is not None else math.inf
+        pre = [(t, g) for t, g in zip(times, ok, strict=True) if t < end]
+        row = {"deg_10s": at10[1], "mm_10s": at10[2],
+               "converge_s": _settle([t for t, _ in pre], [g for _, g in pre], t0),
+               "deg_end": points[-1][1], "mm_end": points[-1][2], "recover_s": math.nan}
+        if bump is not None:
+            post = [(t, g) for t, g in zip(times, ok, strict=True) if t >= bump.t]
+            row["recover_s"] = _settle([t for t, _ in post], [g for _, g in post], bump.t)
+        rows[name] = row
+    return rows
+
+
+def standard_accuracy(scene: Any, cfg: config.Config) -> dict[str, dict[str, float]]:
+    """Person 0 through the fused stream (a's space) and each sensor's own stream (its own
+    space), at display time; ``switches``: how often the fused body id changed."""
+    from edge.eval import multi as scenes
+
+    fcfg = config.with_overrides(cfg, {"fusion.reference": scene.reference})
+    out = list(clean.run(scene.records, fcfg))
+    prefix = cfg.daemon.corrected_prefix
+    rows: dict[str, dict[str, float]] = {}
+    truth = scene.truth(0)
+    tr, switches = scenes.person_track(out, scene.truth(0, any_sensor=True),
+                                       f"{prefix}/{fcfg.fusion.name}")
+    rows["edge fused"] = {**metrics.with_truth(tr, truth, cfg.pipeline.rate),
+                          "switches": float(switches)}
+    for name in scene.sensors:
+        own = scene.truth(0, sensor=name)
+        tr, switches = scenes.person_track(out, own, f"{prefix}/{name}")
+        if len(tr.tau):
+            rows[f"edge {name} alone"] = {**metrics.with_truth(tr, own, cfg.pipeline.rate),
+                                          "switches": float(switches)}
+    return rows
