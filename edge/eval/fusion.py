@@ -22,8 +22,10 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
 from edge import config
 from edge.core import clean, frame, fuse
+from edge.core.calibrate import Pose
 from edge.core.recording import Record
 from edge.eval import baselines, bvh, metrics
 from edge.eval import views as multi
