@@ -105,17 +105,18 @@ class Calibration:
     back from a saved state, used until the first solve confirms or replaces it).
     """
 
-    def __init__(self, topo: Topology, seed: int = 0) -> None:
+    def __init__(self, topo: Topology, seed: int = 0, capacity: int = MAX_FRAMES) -> None:
         J = topo.n_joints
+        self.cap = capacity
         self.mirror = mirror_index(topo)
         self.weight = np.array([GROUP_WEIGHT.get(g, 0.5) for g in topo.group])
         self.seed = seed
-        self.ref = np.zeros((MAX_FRAMES, J, 3))
-        self.obs = np.zeros((MAX_FRAMES, J, 3))
-        self.vel = np.zeros((MAX_FRAMES, J, 3))  # this sensor's joint velocities, m/s
-        self.mask = np.zeros((MAX_FRAMES, J), dtype=bool)  # both tracked, as labelled
-        self.mask_s = np.zeros((MAX_FRAMES, J), dtype=bool)  # both tracked, swapped
-        self.time = np.zeros(MAX_FRAMES)
+        self.ref = np.zeros((capacity, J, 3))
+        self.obs = np.zeros((capacity, J, 3))
+        self.vel = np.zeros((capacity, J, 3))  # this sensor's joint velocities, m/s
+        self.mask = np.zeros((capacity, J), dtype=bool)  # both tracked, as labelled
+        self.mask_s = np.zeros((capacity, J), dtype=bool)  # both tracked, swapped
+        self.time = np.zeros(capacity)
         self.n = 0  # filled rows
         self.head = 0  # next row to write
         self.pose: Pose | None = None
@@ -125,6 +126,7 @@ class Calibration:
         self.solved_at = -math.inf
         self.solves = 0
         self.added = 0
+        self.last_added = -math.inf
         self.running = math.nan  # running frame residual against the pose
         self.running_t = -math.inf
         self.high_since: float | None = None
@@ -155,9 +157,10 @@ class Calibration:
         self.ref[k], self.obs[k], self.mask[k], self.mask_s[k] = ref, obs, both, swapped
         self.vel[k] = 0.0 if vel is None else vel
         self.time[k] = now
-        self.head = (k + 1) % MAX_FRAMES
-        self.n = min(self.n + 1, MAX_FRAMES)
+        self.head = (k + 1) % self.cap
+        self.n = min(self.n + 1, self.cap)
         self.added += 1
+        self.last_added = now
         due = REFINE_EVERY if self.state == "ok" else SOLVE_EVERY
         waiting = self.suspect and self.state != "moved"  # moved or not: let _watch decide
         if self.n >= MIN_FRAMES and now - self.solved_at >= due and not waiting:
@@ -204,7 +207,20 @@ class Calibration:
         m = len(order)
         for arr in (self.ref, self.obs, self.vel, self.mask, self.mask_s, self.time):
             arr[:m] = arr[order]
-        self.n, self.head = m, m % MAX_FRAMES
+        self.n, self.head = m, m % self.cap
+
+    def absorb(self, other: Calibration) -> None:
+        """Take ``other``'s co-observations (the newest that fit) and its pose."""
+        idx = np.argsort(other.time[: other.n], kind="stable")[-self.cap:]
+        m = len(idx)
+        for mine, theirs in ((self.ref, other.ref), (self.obs, other.obs), (self.vel, other.vel),
+                             (self.mask, other.mask), (self.mask_s, other.mask_s),
+                             (self.time, other.time)):
+            mine[:m] = theirs[idx]
+        self.n, self.head = m, m % self.cap
+        self.pose, self.state, self.residual = other.pose, other.state, other.residual
+        self.updated, self.solved_at, self.lag = other.updated, other.solved_at, other.lag
+        self.added, self.last_added = other.added, other.last_added
 
     # -- solving -------------------------------------------------------------------------
     def _rows(self, count: int) -> npt.NDArray[np.intp]:

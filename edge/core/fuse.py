@@ -54,6 +54,8 @@ ASSOC = 0.6  # m: a body this close to a track (torso centres) joins it
 SPLIT = 0.9  # m: a linked body this far from the track's other sensors leaves it
 PAIR_GAP = 0.12  # s: reference frames further apart than this are not interpolated
 HISTORY = 1.0  # s of reference frames kept for pairing
+MAX_CANDIDATES = 12  # candidate pairings of body ids kept per sensor before its pose is known
+CANDIDATE_FRAMES = 300  # co-observations each candidate keeps
 NOISE_GAIN = 0.03  # per frame: how fast a joint's noise estimate follows
 TORSO = ("SpineBase", "SpineMid", "SpineShoulder", "ShoulderLeft", "ShoulderRight", "HipLeft",
          "HipRight")
@@ -91,6 +93,9 @@ class Stream:
     pending: deque[tuple[float, dict[str, tuple[Array, States, Array | None]]]] = field(
         default_factory=deque)  # frames waiting for the reference's frame after them
     arrived: float = -math.inf
+    # before the pose is known, with several people in view: one candidate calibration per
+    # pairing of body ids (reference's, this sensor's); the first that fits is the pose
+    candidates: dict[tuple[str, str], Calibration] = field(default_factory=dict)
 
 
 @dataclass
@@ -346,10 +351,34 @@ class Fusion:
                 if best[0] < ASSOC:
                     used.add(best[1])
                     pairs.append((best[1], bid))
+        elif refs and bodies:
+            self._candidates(s, refs, bodies, now)
+            return
         for rid, bid in pairs:
             xr, mr = refs[rid]
             xo, so, vo = bodies[bid]
             calib.add(xr, mr, xo, so == T, now, vo)
+
+    def _candidates(self, s: Stream, refs: dict[str, tuple[Array, npt.NDArray[np.bool_]]],
+                    bodies: dict[str, tuple[Array, States, Array | None]], now: float) -> None:
+        """Several people and no pose yet: every pairing of a reference body with one of this
+        sensor's is a candidate; a wrong pairing (two people moving differently) never fits,
+        the first that does becomes the sensor's calibration."""
+        for rid, (xr, mr) in refs.items():
+            for bid, (xo, so, vo) in bodies.items():
+                key = (rid, bid)
+                cand = s.candidates.get(key)
+                if cand is None:
+                    if len(s.candidates) >= MAX_CANDIDATES:
+                        stale = min(s.candidates, key=lambda k: s.candidates[k].last_added)
+                        del s.candidates[stale]
+                    cand = s.candidates[key] = Calibration(
+                        self.topo, seed=sum(map(ord, s.name)), capacity=CANDIDATE_FRAMES)
+                cand.add(xr, mr, xo, so == T, now, vo)
+                if cand.usable and s.calib is not None:
+                    s.calib.absorb(cand)
+                    s.candidates.clear()
+                    return
 
     # -- association ---------------------------------------------------------------------
     def _centre(self, xyz: Array, state: States) -> Array:
