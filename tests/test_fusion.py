@@ -467,3 +467,20 @@ def test_viewer_draws_each_frustum_and_the_fused_stream(
         c.publish("edge/calibration", b"", qos=1, retain=True).wait_for_publish(5)
         c.loop_stop()
         c.disconnect()
+
+
+def test_sim_scene_two_people_who_cross() -> None:
+    """The sim branch's scene (edge.eval.multi, bundled mocap): two people in view of both
+    sensors from the start, mirrored labels while they face away, separate drifting clocks."""
+    from edge.eval import fusion as fusion_eval
+    from edge.eval import multi as scenes
+
+    setting = next(s for s in scenes.settings(quick=True) if s.name == "two people cross")
+    scene = scenes.make(setting)
+    cal = fusion_eval.standard_calibration(scene, config.Config())
+    assert cal["b"]["converge_s"] < 10.0 and cal["b"]["deg_10s"] < 2.0, cal
+    acc = fusion_eval.standard_accuracy(scene, config.Config())
+    fused = acc["edge fused"]
+    best = min(r["err_mm"] for n, r in acc.items() if n.endswith(" alone"))
+    assert fused["switches"] == 0 and fused["err_mm"] < 0.8 * best, acc
+    assert fused["hidden_mm"] < 0.5 * acc["edge a alone"]["hidden_mm"], acc

@@ -190,14 +190,52 @@ def render(results: list[tuple[MultiSpec, dict[str, dict[str, float]],
 
 def run(data: Path | None, cfg: config.Config, quick: bool = False,
         log: Callable[[str], None] | None = None) -> str:
-    """Evaluate every multi-sensor scene; the Markdown section (empty without the mocap)."""
+    """Evaluate the standard multi-sensor scenes (``edge.eval.multi``) and the walking scenes
+    on the shared mocap; the Markdown section."""
+    from edge.eval import multi as scenes
+
+    rows = []
+    for setting in scenes.settings(quick):
+        scene = scenes.make(setting)
+        if log is not None:
+            log(f"  multi-sensor: {setting.name} ({len(scene.records)} raw frames)")
+        rows.append((setting.name, standard_calibration(scene, cfg),
+                     standard_accuracy(scene, cfg)))
+    text = render_standard(rows)
     results = []
     for spec in default_specs(data, quick):
         sc = build(spec)
         if log is not None:
             log(f"  multi-sensor: {spec.name} ({len(sc.records)} raw frames)")
         results.append((spec, calibration_rows(sc, spec, cfg), accuracy_rows(sc, spec, cfg)))
-    return render(results) if results else ""
+    return text + ("\n" + render(results) if results else "")
+
+
+def render_standard(rows: list[tuple[str, dict[str, dict[str, float]],
+                                     dict[str, dict[str, float]]]]) -> str:
+    """One line per standard scene: calibration, fused error beside each sensor alone."""
+    lines = ["### Several sensors: the standard scenes (edge.eval.multi; docs/fusion.md)", "",
+             "Errors at display time, person 0, mm; each sensor alone against the truth in its "
+             "own space; hidden: the joints a did not track; calibration of each other sensor "
+             "10 s after its first frame (°, mm of its position) and the time until it stays "
+             "within 2° and 30 mm (after a bump: until it is back).", "",
+             "| scene | calibration | fused err | hidden | jitter | id switches | each alone | "
+             "fused / best alone | hidden / a's |", "|---|---|---:|---:|---:|---:|---|---:|---:|"]
+    for name, cal, acc in rows:
+        c = "; ".join(f"{s} {_fmt(r['deg_10s'])}° {_fmt(r['mm_10s'])} mm in "
+                      f"{_fmt(r['converge_s'])} s" + (f", back {_fmt(r['recover_s'])} s"
+                                                       if math.isfinite(r["recover_s"]) else "")
+                      for s, r in sorted(cal.items()))
+        f = acc["edge fused"]
+        alone = {n.split()[1]: r for n, r in acc.items() if n.endswith(" alone")}
+        each = ", ".join(f"{n} {_fmt(r['err_mm'])}" for n, r in sorted(alone.items()))
+        best = min((r["err_mm"] for r in alone.values()), default=math.nan)
+        ref = alone.get("a")
+        hid = f["hidden_mm"] / ref["hidden_mm"] if ref is not None else math.nan
+        lines.append(f"| {name} | {c} | {_fmt(f['err_mm'])} | {_fmt(f['hidden_mm'])} | "
+                     f"{_fmt(f['jitter_mm'])} | {f['switches']:.0f} | {each} | "
+                     f"{f['err_mm'] / best:.2f} | {hid:.2f} |")
+    return "\n".join(lines) + "\n"
 
 
 def ratios(acc: dict[str, dict[str, float]], reference: str = "a") -> tuple[float, float]:
