@@ -140,7 +140,8 @@ def test_edge_clean_takes_a_multi_sensor_recording_and_the_truth_scores_it() -> 
     out = list(clean.run(sc.records, config.Config(), stats))
     assert stats.frames_in == len(sc.records) and not stats.dropped
     topics = {r.topic for r in out}
-    assert topics == {"skeleton/corrected/a", "skeleton/corrected/b"}
+    # each sensor's own stream, and (fusion on by default) the fused one
+    assert topics == {"skeleton/corrected/a", "skeleton/corrected/b", "skeleton/corrected/fused"}
     for sensor in ("a", "b"):
         truth = sc.truth(0, sensor)
         tr, switches = multi.person_track(out, truth, f"skeleton/corrected/{sensor}")
