@@ -179,6 +179,8 @@ class Fusion:
         else:
             s.offset += 0.002 * (delay - s.offset)
         rx = fr.t + s.offset  # capture, on the receiver clock
+        if len(self.streams) < 2:
+            return  # one sensor: nothing to fuse or calibrate against (yet)
         bodies = {b.id: (b.xyz, b.state) for b in fr.bodies
                   if b.xyz is not None and b.state is not None}
         for b in fr.bodies:
