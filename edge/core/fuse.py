@@ -25,28 +25,25 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections import deque
-from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import topology
+from edge.core import observe, topology
 from edge.core.calibrate import Calibration, mirror_index
 from edge.core.frame import Body, Frame, I, N, T
+from edge.core.observe import ALONG, Seen, Stream, Track
 from edge.core.pipeline import SensorPipeline
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
 
-ALONG = 1.5  # noise along a sensor's viewing ray, relative to across it
 VEL_SIGMA = 0.3  # m/s: uncertainty of the velocity a stale measurement is extrapolated with
 STALE = 0.15  # s: a sensor's measurement older than this is not fused
 MAX_AHEAD = 0.1  # s: longest extrapolation of a measurement
 STATE_WEIGHT = {T: 1.0, I: 0.1, N: 1e-4}
-FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
 FACING_GAIN = 0.2  # per frame: how fast the facing agreement follows
 FACING_SWITCH = 0.25  # the agreement beyond which a body's labelling is taken as mirrored
 SWAP_MARGIN = 0.02  # m: a labelling must fit this much better to replace the other
@@ -56,57 +53,6 @@ PAIR_GAP = 0.12  # s: reference frames further apart than this are not interpola
 HISTORY = 1.0  # s of reference frames kept for pairing
 MAX_CANDIDATES = 12  # candidate pairings of body ids kept per sensor before its pose is known
 CANDIDATE_FRAMES = 300  # co-observations each candidate keeps
-NOISE_GAIN = 0.03  # per frame: how fast a joint's noise estimate follows
-TORSO = ("SpineBase", "SpineMid", "SpineShoulder", "ShoulderLeft", "ShoulderRight", "HipLeft",
-         "HipRight")
-
-
-@dataclass
-class Seen:
-    """One body as one sensor saw it last: own space, reference space, noise and velocity."""
-
-    raw: Array  # (J,3) own camera space
-    state: States
-    t: float  # capture time on the reference clock
-    xyz: Array | None = None  # (J,3) reference space (None: sensor not calibrated)
-    v: Array | None = None  # (J,3) reference space, m/s
-    var: Array | None = None  # (J,) noise variance across the ray, m²
-    side: Array | None = None  # (J,) visibility weight from how side-on the body is
-    prev: tuple[Array, States, float] | None = None  # the measurement before (own space)
-    arrived: float = 0.0
-    agree: float = 0.0  # how well the labels' facing agrees with the feet's (−1…1), this frame
-    feet: float = 0.0  # how much that is worth (0: the feet not seen)
-
-
-@dataclass
-class Stream:
-    """One fused sensor."""
-
-    name: str
-    calib: Calibration | None  # None for the reference
-    offset: float | None = None
-    last_t: float | None = None
-    last_seq: int = -1
-    bodies: dict[str, Seen] = field(default_factory=dict)
-    history: deque[tuple[float, dict[str, tuple[Array, States]]]] = field(
-        default_factory=deque)  # the reference: (receiver time, bodies) of recent frames
-    pending: deque[tuple[float, dict[str, tuple[Array, States, Array | None]]]] = field(
-        default_factory=deque)  # frames waiting for the reference's frame after them
-    arrived: float = -math.inf
-    # before the pose is known, with several people in view: one candidate calibration per
-    # pairing of body ids (reference's, this sensor's); the first that fits is the pose
-    candidates: dict[tuple[str, str], Calibration] = field(default_factory=dict)
-
-
-@dataclass
-class Track:
-    """One person in the fused stream."""
-
-    links: dict[str, str] = field(default_factory=dict)  # sensor → its body id
-    centre: Array | None = None
-    xyz: Array | None = None  # the last fused measurement
-    swap: dict[str, bool] = field(default_factory=dict)  # sensor → its left and right swapped
-    facing: float = 0.0  # running agreement of the track's labels with the feet (−1…1)
 
 
 class Fusion:
@@ -116,14 +62,7 @@ class Fusion:
         self.cfg = cfg
         self.topo = topo or topology.get("kinect_v2")
         self.mirror = mirror_index(self.topo)
-        self.torso = np.array([self.topo.index[j] for j in TORSO if j in self.topo.index])
-        fj = self.topo.frame_joints
-        self.origin_j, self.up_j = fj[0], fj[1]
-        ix = self.topo.index
-        self.shoulders = (ix.get("ShoulderLeft", fj[2]), ix.get("ShoulderRight", fj[3]))
-        self.feet = [(ix[a], ix[f]) for a, f in (("AnkleLeft", "FootLeft"),
-                                                 ("AnkleRight", "FootRight"))
-                     if a in ix and f in ix]
+        self.geo = observe.Geometry(self.topo)
         self.streams: dict[str, Stream] = {}
         self.reference = cfg.fusion.reference or (cfg.fusion.sensors[0] if cfg.fusion.sensors
                                                   else "")
@@ -214,10 +153,10 @@ class Fusion:
             seen.var = (old.var.copy() if old is not None and old.var is not None else
                         np.full(len(raw), self.cfg.pipeline.noise_tracked ** 2))
             if old is not None and old.prev is not None:
-                self._noise(seen.var, old.prev, (old.raw, old.state, old.t), (raw, st, t))
+                observe.noise(seen.var, old.prev, (old.raw, old.state, old.t), (raw, st, t))
             seen.prev = (old.raw, old.state, old.t) if old is not None else None
-            seen.side = self._side(raw)
-            self._facing(seen)
+            seen.side = self.geo.side(raw)
+            self.geo.facing(seen)
             if pose is not None or s.calib is None:
                 seen.xyz = raw.copy() if pose is None else pose.apply(raw)
                 seen.v = np.zeros_like(raw)
@@ -230,64 +169,6 @@ class Fusion:
                     g = min(1.0, 0.4 * (t - old.t) * 30.0)
                     seen.v = np.where(both[:, None], old.v + g * (sample - old.v), 0.8 * old.v)
             s.bodies[bid] = seen
-
-    @staticmethod
-    def _noise(var: Array, a: tuple[Array, States, float], b: tuple[Array, States, float],
-               c: tuple[Array, States, float]) -> None:
-        """Follow each tracked joint's noise from how far the middle of three measurements is
-        off the line through its neighbours (white noise σ: variance σ²(1 + wa² + wc²) per axis)."""
-        (xa, sa, ta), (xb, sb, tb), (xc, sc, tc) = a, b, c
-        span = tc - ta
-        if span <= 1e-3 or span > 0.2:
-            return
-        wa, wc = (tc - tb) / span, (tb - ta) / span
-        e = xb - (wa * xa + wc * xc)
-        ok = (sa == T) & (sb == T) & (sc == T)
-        sample = (e * e).sum(axis=-1) / ((1.0 + wa * wa + wc * wc) * (2.0 + ALONG * ALONG))
-        sample = np.minimum(sample, 9.0 * var)  # a glitch moves the estimate only so far
-        var[ok] += NOISE_GAIN * (sample[ok] - var[ok])
-        np.clip(var, 1e-6, 0.05 ** 2, out=var)
-
-    def _facing(self, seen: Seen) -> None:
-        """Does the labelling look mirrored? A Kinect that sees a person's back labels them as
-        if they faced it; the feet (ankle → foot, whatever their labels) still point the way the
-        person faces. ``agree`` < 0: mirrored, ``feet`` its weight (the feet seen)."""
-        x, st = seen.raw, seen.state
-        feet = np.zeros(3)
-        seen_feet = 0
-        for ankle, foot in self.feet:
-            if st[ankle] == T and st[foot] == T:
-                feet += x[foot] - x[ankle]
-                seen_feet += 1
-        up = x[self.up_j] - x[self.origin_j]
-        across = x[self.shoulders[1]] - x[self.shoulders[0]]
-        nu = float(np.linalg.norm(up))
-        if nu < 1e-6 or not feet.any() or st[self.shoulders[0]] != T or (
-                st[self.shoulders[1]] != T):
-            return
-        up /= nu
-        forward = np.cross(up, across)  # the way the labels say the chest faces
-        feet -= (feet @ up) * up
-        nf, nw = float(np.linalg.norm(feet)), float(np.linalg.norm(forward))
-        if nf < 0.03 or nw < 1e-6:
-            return
-        seen.agree = float(forward @ feet) / (nf * nw)
-        seen.feet = seen_feet / 2.0
-
-    def _side(self, raw: Array) -> Array:
-        """(J,) visibility: 1 facing the sensor (or the back to it); side-on, the joints on the
-        far side of the body count ``FAR_WEIGHT``."""
-        o, up = raw[self.origin_j], raw[self.up_j]
-        across = raw[self.shoulders[1]] - raw[self.shoulders[0]]
-        normal = np.cross(across, up - o)
-        ray = (o + up) / 2.0
-        nn, nr = float(np.linalg.norm(normal)), float(np.linalg.norm(ray))
-        if nn < 1e-9 or nr < 1e-9:
-            return np.ones(len(raw))
-        c2 = (float(normal @ ray) / (nn * nr)) ** 2
-        far = ((raw - (o + up) / 2.0) @ (ray / nr)) > 0.05
-        out: Array = np.where(far, c2 + (1.0 - c2) * FAR_WEIGHT, 1.0)
-        return out
 
     # -- calibration ---------------------------------------------------------------------
     def _calibrate(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States]],
@@ -304,7 +185,7 @@ class Fusion:
             return
         if ref is None or not bodies:
             return
-        moving = {bid: (x, st, self._velocity(s.bodies.get(bid))) for bid, (x, st) in
+        moving = {bid: (x, st, observe.velocity(s.bodies.get(bid))) for bid, (x, st) in
                   bodies.items()}
         if ref.history and ref.history[-1][0] >= rx:
             self._pair(s, rx, moving, now)
@@ -312,16 +193,6 @@ class Fusion:
             s.pending.append((rx, moving))
             while s.pending and s.pending[0][0] < rx - HISTORY:
                 s.pending.popleft()
-
-    @staticmethod
-    def _velocity(seen: Seen | None) -> Array | None:
-        """A body's joint velocities in its sensor's own space from its last two frames."""
-        if seen is None or seen.prev is None or seen.t - seen.prev[2] <= 1e-3:
-            return None
-        x0, s0, t0 = seen.prev
-        v: Array = (seen.raw - x0) / (seen.t - t0)
-        v[(s0 != T) | (seen.state != T) | (np.linalg.norm(v, axis=-1) > 5.0)] = 0.0
-        return v
 
     def _pair(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States, Array | None]],
               now: float) -> None:
@@ -346,10 +217,11 @@ class Fusion:
         elif calib.usable and calib.pose is not None and refs and bodies:
             used: set[str] = set()
             for bid, (x, st, _v) in bodies.items():
-                c = self._centre(calib.pose.apply(x), st)
-                best = min(((float(np.linalg.norm(c - self._centre(rx_, rs.astype(np.int8) * T))),
-                             rid) for rid, (rx_, rs) in refs.items() if rid not in used),
-                           default=(math.inf, ""))
+                c = self.geo.centre(calib.pose.apply(x), st)
+                best = min(((float(np.linalg.norm(
+                    c - self.geo.centre(xr, (mr * T).astype(np.int8)))), rid)
+                    for rid, (xr, mr) in refs.items() if rid not in used),
+                    default=(math.inf, ""))
                 if best[0] < ASSOC:
                     used.add(best[1])
                     pairs.append((best[1], bid))
@@ -383,12 +255,6 @@ class Fusion:
                     return
 
     # -- association ---------------------------------------------------------------------
-    def _centre(self, xyz: Array, state: States) -> Array:
-        ok = state[self.torso] == T
-        pts = xyz[self.torso][ok] if ok.any() else xyz[self.torso]
-        c: Array = pts.mean(axis=0)
-        return c
-
     @staticmethod
     def _suspect(s: Stream) -> bool:
         return s.calib is not None and s.calib.suspect
@@ -414,7 +280,7 @@ class Fusion:
         for bid, seen in s.bodies.items():
             if seen.xyz is None or seen.arrived != now:
                 continue
-            c = self._centre(seen.xyz, seen.state)
+            c = self.geo.centre(seen.xyz, seen.state)
             had = linked.get(bid)
             if had is not None:
                 others = self._others_centre(self.tracks[had], s.name)
@@ -477,7 +343,7 @@ class Fusion:
         return np.mean(xs, axis=0) if xs else None
 
     def _others_centre(self, tr: Track, skip: str) -> Array | None:
-        cs = [self._centre(b.xyz, b.state) for n, bid in tr.links.items() if n != skip
+        cs = [self.geo.centre(b.xyz, b.state) for n, bid in tr.links.items() if n != skip
               for b in [self.streams[n].bodies.get(bid)] if b is not None and b.xyz is not None]
         return np.mean(cs, axis=0) if cs else None
 
@@ -493,7 +359,7 @@ class Fusion:
             if not parts:
                 continue
             xyz, state = self._combine(parts, t)
-            tr.centre = self._centre(xyz, state)
+            tr.centre = self.geo.centre(xyz, state)
             tr.xyz = xyz
             bodies.append(Body(str(tid), xyz, state))
         room = max(self.cfg.pipeline.max_bodies - len(bodies), 0)
