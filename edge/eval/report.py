@@ -163,6 +163,7 @@ class Evaluation:
     example: Clip | None = None
     cost: dict[str, float] = dataclasses.field(default_factory=dict)
     family: suite.Result | None = None
+    multi: str = ""  # the several-sensors section (edge.eval.fusion), Markdown
 
 
 def _quiet(_message: str) -> None:
@@ -285,6 +286,8 @@ def render(ev: Evaluation) -> str:
     if ev.cost:
         parts.append(f"Per-frame cost, one body, 25 joints: push {ev.cost['push_us']:.0f} µs, "
                      f"tick {ev.cost['tick_us']:.0f} µs (CPU time, best of 3).")
+    if ev.multi:
+        parts.append(ev.multi.strip())
     return "\n\n".join(parts) + "\n"
 
 
@@ -318,6 +321,9 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
             suite.evaluate_multi(multi.settings(), cfg, ev.family, log=log, jobs=jobs)
     if ev.example is not None:
         ev.cost = measure_cost(ev.example, cfg)
+    from edge.eval import fusion as fusion_eval
+
+    ev.multi = fusion_eval.run(data, cfg, quick, log)  # several sensors (docs/fusion.md)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(render(ev))
     if plots and ev.example is not None:
