@@ -36,7 +36,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_broker as bb
 
-from edge import broker, config, users
+from edge import broker, config, users, wire
 
 HOST = "127.0.0.1"
 DAEMON = ("edge", "bench-daemon-password")
@@ -47,7 +47,7 @@ def _connect(port: int, client_id: str, subscribe: str | None = None,
              login: tuple[str, str] | None = None) -> socket.socket:
     s = socket.create_connection((HOST, port))
     s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    s.sendall(broker.connect_packet(client_id, 60, login))
+    s.sendall(wire.connect(client_id.encode(), 60, login))
     ack = s.recv(4)
     assert ack == b"\x20\x02\x00\x00", f"CONNACK {ack.hex()}"
     if subscribe:

@@ -229,9 +229,9 @@ def micro(payload: int, n: int = 100_000) -> None:
         return (time.perf_counter() - t) / n * 1e6
 
     async def both() -> tuple[float, float]:
-        conn = broker._Conn(_Transport(), 1 << 20)
+        conn = broker.guard._Conn(_Transport(), 1 << 20)
         bare = min([await per_packet(_Replay(pieces)) for _ in range(3)])
-        guarded = min([await per_packet(broker._GuardedReader(_Replay(pieces), conn))
+        guarded = min([await per_packet(broker.guard._GuardedReader(_Replay(pieces), conn))
                        for _ in range(3)])
         return bare, guarded
 

@@ -41,7 +41,6 @@ import secrets
 import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -91,12 +90,12 @@ def connect_packet(client_id: str = "", keepalive: int = 60) -> bytes:
 
 
 def subscribe_packet(topic: str, packet_id: int = 1, qos: int = 0) -> bytes:
-    return wire.packet(0x82, struct.pack("!H", packet_id) + _str(topic.encode()) + bytes([qos]))
+    return wire.subscribe(topic, packet_id, qos)
 
 
 def publish_packet(topic: str, payload: bytes, retain: bool = False) -> bytes:
     """QoS 0 PUBLISH; its size as both brokers count it is 1 + 2 + len(topic) + len(payload)."""
-    return wire.packet(0x30 | int(retain), _str(topic.encode()) + payload)
+    return wire.publish(topic, payload, retain)
 
 
 DISCONNECT = wire.DISCONNECT

@@ -582,13 +582,13 @@ def test_mosquitto_files_are_readable_by_mosquitto(tmp_path: Path) -> None:
     access = users.Access.load(tmp_path / "users")
     run = tmp_path / "run"
     run.mkdir(mode=0o700)
-    files, written, login = broker._mosquitto_files(config.Broker(), access, run)
+    files, written, login = broker.mosquitto._mosquitto_files(config.Broker(), access, run)
     assert files.password_file and files.acl_file and login is not None
     assert len(written) == 2
     text = Path(files.password_file).read_text()
-    assert f"{broker.REPORTER}:$7$" in text and "cam1:$7$" in text
+    assert f"{broker.mosquitto.REPORTER}:$7$" in text and "cam1:$7$" in text
     acl = Path(files.acl_file).read_text()
-    assert f"user {broker.REPORTER}\ntopic write edge/broker" in acl
+    assert f"user {broker.mosquitto.REPORTER}\ntopic write edge/broker" in acl
     for p in written:
         assert p.stat().st_mode & 0o077 == 0  # private
     if os.geteuid() == 0 and MOSQUITTO is not None:

@@ -448,7 +448,7 @@ def _broker_argv(tmp_path: Path, port: int) -> list[str]:
             "--port", str(port), "--ws-port", "0"]
 
 
-@pytest.mark.skipif(not HAVE_BROKER, reason="edge/broker.py not written yet")
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
 def test_broker_ready_once_listening(manager: Manager, tmp_path: Path) -> None:
     port = free_port()
     p = _spawn(_broker_argv(tmp_path, port), _env(manager), tmp_path / "broker.log")
@@ -461,7 +461,7 @@ def test_broker_ready_once_listening(manager: Manager, tmp_path: Path) -> None:
         assert _stop(p) == 0
 
 
-@pytest.mark.skipif(not HAVE_BROKER, reason="edge/broker.py not written yet")
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
 def test_broker_not_ready_when_it_cannot_listen(manager: Manager, tmp_path: Path) -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
@@ -476,7 +476,7 @@ def test_broker_not_ready_when_it_cannot_listen(manager: Manager, tmp_path: Path
     assert manager.lines("READY") == []
 
 
-@pytest.mark.skipif(not HAVE_BROKER, reason="edge/broker.py not written yet")
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
 def test_broker_watchdog_and_stopping(manager: Manager, tmp_path: Path) -> None:
     """The broker unit has WatchdogSec= too: its event loop must ping (service.heartbeat)."""
     port = free_port()
