@@ -44,8 +44,11 @@ class Broker:
     connect_timeout: float = _f(10.0, "close a connection that sends no CONNECT this long, s "
                                 "(amqtt; Mosquitto waits ~90 s)", 0.5, 600.0)
     mosquitto_bin: str = _f("mosquitto", "the mosquitto executable (backend mosquitto)")
-    users_file: str = _f("/etc/edge/users", "accounts and roles (edge users); while the file "
-                         "does not exist the broker is open to everyone")
+    users_file: str = _f("/etc/edge/users", "accounts and roles (edge users); the first start "
+                         "creates it with an admin account (in the state directory when this "
+                         "path is not writable)")
+    open: bool = _f(False, "no accounts at all: anyone may publish anything (a closed lab "
+                    "only; warned at every start)")
     allow_anonymous: bool = _f(True, "with a users file: may clients without an account read "
                                "the corrected stream, edge/info and edge/status")
     tls_port: int = _f(0, "MQTT over TLS port (tls_cert and tls_key needed); 0 turns the "
@@ -82,8 +85,6 @@ class Daemon:
                                "corrected frames go to <corrected_prefix>/<sensor>")
     status_interval: float = _f(1.0, "seconds between retained edge/status updates", 0.1, 3600.0)
     max_sensors: int = _f(16, "most sensors served at once; more are dropped and counted", 1, 1024)
-    mirror_raw: bool = _f(True, "republish each valid raw frame on <corrected_prefix>/<sensor>/raw "
-                          "so read-only viewers can overlay it")
     log_every: float = _f(10.0, "at most one log line per drop reason per this many s", 0.0, 3600.0)
 
 

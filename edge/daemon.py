@@ -5,9 +5,10 @@ output tick (messages are stamped on arrival with the monotonic clock), then eve
 pipeline ticks and its frame is published, QoS 0, not retained. Output timing therefore comes
 from the monotonic clock, never from input; a stale frame is never queued (there is no queue).
 
-Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out, plus the validated
-raw frame mirrored on ``<corrected_prefix>/<sensor>/raw``; retained ``edge/info`` and
-``edge/status`` (will: offline); requests on ``edge/control`` (docs/topics.md).
+Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out (nothing else under
+that prefix: a viewer overlays raw frames from ``<raw_prefix>/<sensor>``, which anyone may
+read); retained ``edge/info`` and ``edge/status`` (will: offline); requests on ``edge/control``
+(docs/topics.md). Every parsed raw frame passes ``edge.core.sanity`` before its pipeline.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 import paho.mqtt.client as paho
 
 from edge import FORMAT, __version__, config, mqtt, service
-from edge.core import frame, topology
+from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
 
@@ -58,6 +59,7 @@ class Sensor:
     """One sensor's pipeline and its counters."""
 
     pipe: SensorPipeline
+    gate: sanity.Tracker = field(default_factory=sanity.Tracker)
     frames_in: int = 0
     frames_out: int = 0
     last_arrival: float = 0.0
@@ -146,10 +148,13 @@ class Daemon:
         if msg.topic == CONTROL_TOPIC:
             self._control(msg.payload)
             return
+        self._raw(msg.topic[len(self.cfg.daemon.raw_prefix) + 1:], msg.payload, now)
+
+    def _raw(self, name: str, payload: bytes | bytearray, now: float) -> None:
+        """One raw frame of sensor ``name``: parsed, gated, pushed into its pipeline."""
         dc, pc = self.cfg.daemon, self.cfg.pipeline
-        name = msg.topic[len(dc.raw_prefix) + 1:]
         try:
-            fr = frame.parse(msg.payload, max_bodies=pc.max_bodies)
+            fr = frame.parse(payload, max_bodies=pc.max_bodies)
         except FrameError as exc:
             self.drops.add(exc.reason, name, str(exc), now)
             return
@@ -162,7 +167,20 @@ class Daemon:
             sensor = Sensor(SensorPipeline(pc, topo))
             self.sensors[name] = sensor
             log.info("new sensor %s (%s)", name, topo.name, extra={"sensor": name})
+        self._push(name, sensor, fr, now)
+
+    def _push(self, name: str, sensor: Sensor, fr: frame.Frame, now: float) -> None:
+        verdict = sensor.gate.check(fr, now)  # edge.core.sanity: no poison frame gets in
+        if verdict.reason:
+            self.drops.add(verdict.reason, name, verdict.detail, now)
+            return
         try:
+            if verdict.reset:  # the sensor's clock changed: its filters start again
+                log.info("sensor %s: new clock; its filters start again", name,
+                         extra={"sensor": name})
+                sensor.pipe = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
+            if verdict.restart:  # a body is elsewhere now: its filters start again
+                sensor.pipe.push(sanity.restart_frame(fr, verdict.restart), now)
             reason = sensor.pipe.push(fr, now)
         except Exception as exc:  # a pipeline bug must not take the daemon (and its stream) down
             log.exception("pipeline error on a frame from %s", name, extra={"sensor": name})
@@ -175,8 +193,6 @@ class Daemon:
         sensor.last_arrival = now
         if sensor.unsent is None:
             sensor.unsent = now
-        if dc.mirror_raw:
-            self.client.publish(f"{dc.corrected_prefix}/{name}/raw", msg.payload, qos=0)
 
     def _broker_report(self, payload: bytes | bytearray) -> None:
         """Keep the broker's counters (edge/broker) for edge/status."""
@@ -253,7 +269,6 @@ class Daemon:
             "topics": {
                 "raw": f"{dc.raw_prefix}/+",
                 "corrected": f"{dc.corrected_prefix}/+",
-                "raw_mirror": f"{dc.corrected_prefix}/+/raw",
                 "status": STATUS_TOPIC,
                 "control": CONTROL_TOPIC,
                 "info": INFO_TOPIC,

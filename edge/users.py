@@ -8,13 +8,16 @@ The users file (``broker.users_file``, default ``/etc/edge/users``) has one line
 the Mosquitto backend reads the same hashes from a generated ``password_file`` and the amqtt
 plugin verifies them with ``hashlib``. Roles:
 
-- anonymous (no account): read ``skeleton/corrected/#``, ``edge/info``, ``edge/status``;
+- anonymous (no account): read ``skeleton/corrected/#``, ``skeleton/raw/+``, ``skeleton/rig/#``,
+  ``edge/info``, ``edge/status``; publish nothing;
 - ``sensor``: that, and publish ``skeleton/raw/<its sensor>``;
-- ``daemon`` (edge's own account): read raw frames, control requests and the broker's
-  counters (``edge/broker``, ``$SYS/broker/#``), publish corrected frames, info, status and
-  control replies;
-- ``admin``: what anonymous may, read the broker's counters, publish ``edge/control`` and read
-  its replies.
+- ``bridge``: that, and publish its own status on ``edge/bridges/<its name>``;
+- ``daemon`` (edge's own account, made by the appliance: ``edge.accounts``): read raw frames,
+  control requests, ``edge/#`` and the broker's counters (``$SYS/broker/#``), publish corrected
+  frames, rig streams and every ``edge/`` topic it owns (info, status, calibration, control
+  replies…);
+- ``admin``: what anonymous may, read the broker's counters and ``edge/#``, publish
+  ``edge/control`` and ``edge/bridges/#``.
 
 A subscription is allowed only when every topic it could match is readable (``within``), so an
 anonymous ``#`` is refused instead of silently leaking raw frames or control replies.
@@ -34,19 +37,22 @@ from pathlib import Path
 from edge import atomic
 from edge.errors import ConfigError
 
-ROLES = ("sensor", "daemon", "admin")
+ROLES = ("sensor", "bridge", "daemon", "admin")
 ITERATIONS = 20_000  # PBKDF2-SHA512; ~10 ms per check here, once per CONNECT
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+INTERNAL = "_edge-"  # names edge keeps for its own accounts (edge.accounts), never a site's
 
-READ_ALL = ("skeleton/corrected/#", "edge/info", "edge/status")
+READ_ALL = ("skeleton/corrected/#", "skeleton/raw/+", "skeleton/rig/#", "edge/info",
+            "edge/status")
 BROKER = ("edge/broker", "$SYS/broker/#")  # the broker's own counters and client count
 RULES: dict[str | None, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    # role: (may read, may write); "{sensor}" is the account's sensor
+    # role: (may read, may write); "{sensor}" is the account's sensor, "{name}" its name
     None: (READ_ALL, ()),
     "sensor": (READ_ALL, ("skeleton/raw/{sensor}",)),
-    "daemon": ((*READ_ALL, *BROKER, "skeleton/raw/+", "edge/control"),
-               ("skeleton/corrected/#", "edge/info", "edge/status", "edge/control/reply/#")),
-    "admin": ((*READ_ALL, *BROKER, "edge/control/reply/#"), ("edge/control",)),
+    "bridge": (READ_ALL, ("edge/bridges/{name}",)),
+    "daemon": ((*READ_ALL, "edge/#", "$SYS/broker/#"),
+               ("skeleton/corrected/#", "skeleton/rig/#", "edge/#")),
+    "admin": ((*READ_ALL, "edge/#", "$SYS/broker/#"), ("edge/control", "edge/bridges/#")),
 }
 
 
@@ -90,10 +96,13 @@ def new_password() -> str:
     return secrets.token_urlsafe(16)
 
 
-def check(name: str, role: str, sensor: str) -> None:
-    """Refuse a bad account definition, naming what is wrong."""
+def check(name: str, role: str, sensor: str, internal: bool = False) -> None:
+    """Refuse a bad account definition, naming what is wrong (``internal``: one of edge's own
+    ``_edge-`` accounts, which a users file may not hold)."""
     if not _NAME.match(name):
         raise ConfigError(f"user name {name!r}: expected 1-64 of A-Z a-z 0-9 _ . -")
+    if name.startswith(INTERNAL) != internal:
+        raise ConfigError(f"user name {name!r}: names starting {INTERNAL} are edge's own")
     if role not in ROLES:
         raise ConfigError(f"role {role!r}: expected one of {', '.join(ROLES)}")
     if role == "sensor" and not _NAME.match(sensor):
@@ -173,8 +182,8 @@ def within(filt: str, pattern: str) -> bool:
 
 def _rules(user: User | None) -> tuple[tuple[str, ...], tuple[str, ...]]:
     read, write = RULES[user.role if user else None]
-    sensor = user.sensor if user else ""
-    return read, tuple(w.replace("{sensor}", sensor) for w in write)
+    sensor, name = (user.sensor, user.name) if user else ("", "")
+    return read, tuple(w.replace("{sensor}", sensor).replace("{name}", name) for w in write)
 
 
 def may_publish(user: User | None, topic: str) -> bool:
@@ -197,23 +206,27 @@ _DUMMY: list[str] = []  # a hash to check unknown names against, so they take as
 
 @dataclass(frozen=True)
 class Access:
-    """The broker's view of the users file: ``users`` is None while the file does not exist
-    (then the broker is open: anyone may connect and do anything, as before accounts)."""
+    """The broker's view of the users file: ``users`` is None only for ``broker.open = true``
+    (then anyone may connect and do anything, as before accounts)."""
 
     users: dict[str, User] | None
     allow_anonymous: bool = True
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str], allow_anonymous: bool = True) -> Access:
-        """Read ``broker.users_file``; a file that exists but cannot be read is a ConfigError."""
+    def load(cls, path: str | os.PathLike[str], allow_anonymous: bool = True,
+             extra: dict[str, User] | None = None) -> Access:
+        """Read ``broker.users_file`` (and add ``extra``, edge's own accounts); a missing or
+        unreadable file is a ConfigError: an open broker is ``Access(None)``, asked for."""
         p = Path(path)
         try:
-            return cls(load(p), allow_anonymous)
+            found = load(p)
         except FileNotFoundError:
-            return cls(None, True)
+            raise ConfigError(f"broker.users_file = {str(p)!r} does not exist (edge users add, "
+                              "or broker.open = true for a broker without accounts)") from None
         except OSError as exc:
             raise ConfigError(f"broker.users_file = {str(p)!r}: cannot read it "
                               f"({exc.strerror or exc})") from None
+        return cls({**found, **(extra or {})}, allow_anonymous)
 
     @property
     def open(self) -> bool:

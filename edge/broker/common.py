@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from edge import __version__, config, limits, users
+from edge import __version__, accounts, config, limits, users
 from edge.errors import ConfigError
 
 log = logging.getLogger("edge.broker")
@@ -60,15 +60,15 @@ class Running:
         return {"0.0.0.0": "127.0.0.1", "": "127.0.0.1", "::": "::1"}.get(self.host, self.host)
 
 def _access(b: config.Broker) -> users.Access:
-    """The users file, read once at start (``edge users`` changes need a broker restart)."""
-    access = users.Access.load(b.users_file, b.allow_anonymous)
-    if access.users is None:
-        log.warning("no users file %s: the broker is open, anyone may publish anything "
-                    "(docs/security.md)", b.users_file)
-    else:
-        log.info("%d accounts from %s; anonymous clients %s", len(access.users), b.users_file,
-                 "may read the corrected stream" if access.allow_anonymous else "refused")
+    """The accounts, read once at start (``edge users`` changes need a broker restart); the
+    users file and edge's own accounts are made first when missing (``edge.accounts``)."""
+    access = accounts.access(b)
+    if access.users is not None:
+        log.info("%d accounts from %s; anonymous clients %s", len(access.users),
+                 accounts.users_path(b), "may read (never publish)" if access.allow_anonymous
+                 else "refused")
     return access
+
 
 def _check_tls_files(b: config.Broker) -> None:
     check_tls(b)

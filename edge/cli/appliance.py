@@ -28,10 +28,11 @@ from edge.errors import EdgeError
 def correct(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, user: str | None,
             password: str | None, verbose: bool) -> None:
     """Run the correction daemon against a broker (default localhost:1883)."""
-    from edge import daemon, supervise
+    from edge import accounts, daemon, supervise
 
     cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
     setup_logging("edge-correct", verbose)
+    cfg = accounts.daemon_config(cfg)  # edge's own account, made by the broker's first start
     path = config.resolve_path(ctx.find_root().params.get("config_path"))
     d = daemon.Daemon(cfg, path)
     stop = threading.Event()
@@ -46,11 +47,15 @@ def correct(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, us
 
 def _appliance(ctx: click.Context, backend: str | None, host: str | None, port: int | None,
                ws_port: int | None, http_port: int | None) -> tuple[config.Config, list[Any]]:
-    from edge import supervise
+    from edge import accounts, supervise
 
     cfg = load_config(ctx, {"broker.backend": backend, "broker.host": host, "broker.port": port,
                             "broker.ws_port": ws_port, "http.port": http_port})
     b = cfg.broker
+    try:
+        accounts.ensure(b)  # before the children: the broker reads the accounts at start
+    except EdgeError as exc:
+        raise click.ClickException(str(exc)) from None
     cpath = ctx.find_root().params.get("config_path")
     broker_args = ["broker", "--backend", b.backend, "--host", b.host, "--port", str(b.port),
                    "--ws-port", str(b.ws_port), "--http-port", str(cfg.http.port)]
@@ -92,11 +97,15 @@ def demo(ctx: click.Context, backend: str | None, host: str | None, port: int | 
          ws_port: int | None, http_port: int | None, bodies: int, sensor: str,
          sensor_rate: float, duration: float | None) -> None:
     """The appliance plus a built-in sensor stand-in: no hardware needed."""
-    from edge import mqtt, supervise
+    from edge import accounts, mqtt, supervise
     from edge import sensor as standin
 
     setup_logging("edge-demo")
     cfg, children = _appliance(ctx, backend, host, port, ws_port, http_port)
+    try:
+        login = accounts.standin(cfg.broker, sensor)  # the stand-in sensor's own account
+    except EdgeError as exc:
+        raise click.ClickException(str(exc)) from None
     local = children[1].argv[-3]
     stop = threading.Event()
     supervise.install_signals(stop)
@@ -105,7 +114,9 @@ def demo(ctx: click.Context, backend: str | None, host: str | None, port: int | 
     def sensor_loop() -> None:
         if not supervise.wait_port(local, cfg.broker.port, 20.0):
             return
-        client = mqtt.client(config.Mqtt(host=local, port=cfg.broker.port), "standin")
+        client = mqtt.client(config.Mqtt(host=local, port=cfg.broker.port,
+                                         username=login[0] if login else "",
+                                         password=login[1] if login else ""), "standin")
         client.connect(local, cfg.broker.port)
         client.loop_start()
         supervise.wait_port(local, cfg.broker.port, 1.0)

@@ -59,14 +59,18 @@ def mqtt_overrides(mqtt_host: str | None, mqtt_port: int | None, user: str | Non
 def client_config(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None,
                   user: str | None, password: str | None) -> config.Config:
     """The config of a client command. With no host given anywhere (option, EDGE_HOST, the
-    file) and no broker on this machine, the appliance is looked for by mDNS (1.5 s)."""
+    file) and no broker on this machine, the appliance is looked for by mDNS (1.5 s). Run on
+    the appliance itself with no user given, it logs in as the local admin when this process
+    may read that password (``edge.accounts``)."""
+    from edge import accounts
+
     cfg = load_config(ctx, mqtt_overrides(mqtt_host, mqtt_port, user, password))
     if mqtt_host is not None or cfg.mqtt.host != config.Mqtt().host:
-        return cfg
+        return accounts.admin_config(cfg)
     from edge import supervise
 
     if supervise.wait_port(cfg.mqtt.host, cfg.mqtt.port, 0.3):
-        return cfg
+        return accounts.admin_config(cfg)
     try:
         from edge import discovery
 

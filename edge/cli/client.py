@@ -148,8 +148,12 @@ def tune(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, user:
                                            "persist": not no_persist})
         else:
             reply = ask.request(cfg.mqtt, {"cmd": "show"})
-    except EdgeError as exc:
+    except ask.UnreachableError as exc:
         raise click.ClickException(str(exc)) from None
+    except EdgeError as exc:
+        from edge import accounts
+
+        raise click.ClickException(f"{exc}\n{accounts.missing_admin(cfg)}") from None
     if reply.get("status") != "ok":
         raise click.ClickException(f"refused: {reply.get('error')}")
     data = reply.get("data") or {}

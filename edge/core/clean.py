@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from edge import config
-from edge.core import frame, topology
+from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.core.recording import Record
 from edge.core.topology import Topology
@@ -32,12 +32,13 @@ class SensorFilter(Protocol):
 
 @dataclass
 class Sensor:
-    """A sensor's filter, its topology and its place on the output grid."""
+    """A sensor's filter, its topology, its place on the output grid and its sanity gate."""
 
     pipe: SensorFilter
     topo: Topology
     anchor: float
     k: int = 0
+    gate: sanity.Tracker = field(default_factory=sanity.Tracker)
 
     def at(self, k: int, rate: float) -> float:
         return self.anchor + k / rate
@@ -103,6 +104,14 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
         if s is None or s.topo is not topo:
             s = Sensor(make(topo) if make else SensorPipeline(pc, topo), topo, rec.t)
             sensors[name] = s
+        verdict = s.gate.check(fr, rec.t)  # as the daemon does: no poison frame gets in
+        if verdict.reason:
+            stats.dropped[verdict.reason] += 1
+            continue
+        if verdict.reset:
+            s.pipe = make(topo) if make else SensorPipeline(pc, topo)
+        if verdict.restart:
+            s.pipe.push(sanity.restart_frame(fr, verdict.restart), rec.t)
         reason = s.pipe.push(fr, rec.t)
         if reason:
             stats.dropped[reason] += 1
