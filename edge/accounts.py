@@ -13,8 +13,9 @@ so the parent of ``edge run`` and its broker child may both call it:
   ``edge users`` never shows it. ``accounts(b)`` hands the broker these internal accounts beside
   the users file's; ``daemon_config(cfg)`` hands the daemon its login.
 
-``credentials/`` is in the state directory (``$STATE_DIRECTORY`` under systemd, ``/var/lib/edge``
-as root, else ``$XDG_STATE_HOME/edge`` or ``~/.local/state/edge``), mode 0750, each file 0640:
+``credentials/`` is in the state directory (``$STATE_DIRECTORY`` under systemd, else
+``$XDG_STATE_HOME/edge`` when that is set, ``/var/lib/edge`` as root, ``~/.local/state/edge``
+otherwise), mode 0750, each file 0640:
 as root its group is the service group ``edge`` when that exists, so only root and the service
 group can read a password. Each file is one line ``name:password``.
 
@@ -64,10 +65,12 @@ def state_dir() -> Path:
     runtime = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
     if runtime:
         return Path(runtime)
+    xdg = os.environ.get("XDG_STATE_HOME", "")
+    if xdg:
+        return Path(xdg) / "edge"
     if os.geteuid() == 0:
         return SYSTEM_STATE
-    xdg = os.environ.get("XDG_STATE_HOME", "")
-    return (Path(xdg) if xdg else Path.home() / ".local" / "state") / "edge"
+    return Path.home() / ".local" / "state" / "edge"
 
 
 def _state_dirs() -> list[Path]:

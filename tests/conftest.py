@@ -17,14 +17,21 @@ Fixtures
     ``broker_factory(backend, **settings)`` starts one with other ``[broker]`` settings, e.g.
     ``broker_factory("amqtt", stall_seconds=1.0)``; each is stopped at teardown.
 ``mqtt_client``
-    ``mqtt_client(broker, transport="tcp"|"websockets", keepalive=15, client_id="")`` → a
-    connected ``PahoClient`` (paho-mqtt 2.x, MQTT 3.1.1, TCP_NODELAY, loop thread running),
-    disconnected at teardown. ``.subscribe(topic)`` waits for the SUBACK, ``.publish(...)`` for
-    the send, ``.expect(timeout)`` returns the next message, ``.messages`` is the queue.
+    ``mqtt_client(broker, transport="tcp"|"websockets", keepalive=15, client_id="",
+    user="tester")`` → a connected ``PahoClient`` (paho-mqtt 2.x, MQTT 3.1.1, TCP_NODELAY, loop
+    thread running), disconnected at teardown. ``user`` is one of the fixture's accounts (all
+    with ``PASSWORD``): ``tester`` (role daemon, the default), ``admin``, or a sensor in
+    ``SENSORS`` (``user="k1"`` publishes ``skeleton/raw/k1``); ``user=None`` is anonymous.
+    ``.subscribe(topic)`` waits for the SUBACK, ``.publish(...)`` for the send,
+    ``.expect(timeout)`` returns the next message, ``.messages`` is the queue.
 ``topic``
-    A topic unique to the test: ``test/<test name>/<random>``.
+    A topic unique to the test: ``edge/test/<test name>/<random>`` (``tester`` reads and
+    writes it; anonymous clients may not).
 
 Every broker config the fixtures write sets ``[http] enabled = false``: no test binds 8080.
+The brokers are secure, as by default: each gets a users file with the fixture's accounts
+(``write_fixture_users``) unless ``users_file`` (or ``open``) is given, and edge's own accounts
+(the daemon's) live in a state directory of the session (``$XDG_STATE_HOME``).
 
 Helpers: ``free_port()``, ``start_broker(...)``, ``PahoClient``, and raw MQTT 3.1.1 packets
 (``connect_packet``, ``subscribe_packet``, ``publish_packet``, ``mqtt_handshake``) for clients
@@ -84,9 +91,13 @@ remaining_length = wire.varint  # MQTT's variable-length integer
 _str = wire.mstr
 
 
-def connect_packet(client_id: str = "", keepalive: int = 60) -> bytes:
-    """CONNECT, clean session, MQTT 3.1.1."""
-    return wire.connect(client_id.encode(), keepalive)
+def connect_packet(client_id: str = "", keepalive: int = 60,
+                   login: tuple[str, str] | None = None) -> bytes:
+    """CONNECT, clean session, MQTT 3.1.1 (with a user name and password when given)."""
+    return wire.connect(client_id.encode(), keepalive, login)
+
+
+TESTER_LOGIN = ("tester", "edge-test-password")  # the fixture's tester account (below)
 
 
 def subscribe_packet(topic: str, packet_id: int = 1, qos: int = 0) -> bytes:
@@ -164,6 +175,45 @@ def server_side_state(broker_port: int, client_port: int) -> str | None:
     return None
 
 
+# ---- accounts ---------------------------------------------------------------------------------
+
+PASSWORD = "edge-test-password"  # every fixture account's
+TESTER = "tester"  # role daemon: reads and writes edge/# (the ``topic`` fixture is under it)
+SENSORS = ("k1", "k2", "k3", "k4", "a", "kinect", "bench", "fuzz")  # each: sensor for itself
+_USERS: list[str] = []
+
+
+def write_fixture_users(path: Path) -> None:
+    """A users file with the fixture's accounts: ``tester`` (daemon), ``admin`` (admin) and one
+    sensor account per name in SENSORS (named after its sensor), all with PASSWORD."""
+    from edge import users
+
+    if not _USERS:
+        hashed = users.hash_password(PASSWORD, 1000)  # fast connects; the rules are the same
+        accounts = {TESTER: users.User(TESTER, "daemon", "", hashed),
+                    "admin": users.User("admin", "admin", "", hashed)}
+        accounts.update({n: users.User(n, "sensor", n, hashed) for n in SENSORS})
+        _USERS.append("".join(u.line() + "\n" for u in accounts.values()))
+    path.write_text(_USERS[0])
+    path.chmod(0o640)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _state_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """edge's own accounts (edge.accounts) go to a state directory of the session, never the
+    developer's ~/.local/state: every broker, daemon and CLI a test starts inherits it."""
+    saved = {k: os.environ.get(k) for k in ("XDG_STATE_HOME", "STATE_DIRECTORY")}
+    state = tmp_path_factory.mktemp("state")
+    os.environ["XDG_STATE_HOME"] = str(state)
+    os.environ.pop("STATE_DIRECTORY", None)
+    yield state
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 # ---- broker subprocesses ----------------------------------------------------------------------
 
 @dataclass
@@ -197,11 +247,20 @@ class BrokerProcess:
                 "--backend", self.backend, "--host", self.host, "--port", str(self.port),
                 "--ws-port", str(self.ws_port)]
 
+    @property
+    def users_path(self) -> Path:
+        return self.workdir / "users"
+
     def _write_config(self) -> None:
         lines = ["[http]", "enabled = false", "", "[broker]"]
         if self.backend == "mosquitto" and MOSQUITTO:
             lines.append(f'mosquitto_bin = "{MOSQUITTO}"')
-        for key, value in self.settings.items():
+        settings = dict(self.settings)
+        if "users_file" not in settings:  # the secure default, with the fixture's accounts
+            if not self.users_path.exists():
+                write_fixture_users(self.users_path)
+            settings["users_file"] = str(self.users_path)
+        for key, value in settings.items():
             rendered = (f'"{value}"' if isinstance(value, str)
                         else str(value).lower() if isinstance(value, bool) else repr(value))
             lines.append(f"{key} = {rendered}")
@@ -303,8 +362,9 @@ def amqtt_broker(broker_factory: Callable[..., BrokerProcess]) -> BrokerProcess:
 
 @pytest.fixture
 def topic(request: pytest.FixtureRequest) -> str:
+    """A topic of this test's own, under edge/: the fixture's ``tester`` may read and write it."""
     name = "".join(c if c.isalnum() else "_" for c in request.node.name)
-    return f"test/{name}/{secrets.token_hex(3)}"
+    return f"edge/test/{name}/{secrets.token_hex(3)}"
 
 
 # ---- paho clients -----------------------------------------------------------------------------
@@ -313,7 +373,8 @@ class PahoClient:
     """A connected paho-mqtt 2.x client whose loop thread queues every message it receives."""
 
     def __init__(self, host: str, port: int, *, transport: str = "tcp", client_id: str = "",
-                 keepalive: int = 15, timeout: float = 5.0) -> None:
+                 keepalive: int = 15, timeout: float = 5.0, user: str | None = None,
+                 password: str = PASSWORD) -> None:
         self.messages: queue.Queue[mqtt.MQTTMessage] = queue.Queue()
         self.connected = threading.Event()
         self.disconnected = threading.Event()
@@ -326,6 +387,8 @@ class PahoClient:
         c.on_message = lambda _c, _u, msg: self.messages.put(msg)
         c.on_subscribe = self._on_subscribe
         c.on_socket_open = self._on_socket_open
+        if user is not None:
+            c.username_pw_set(user, password)
         c.connect(host, port, keepalive)
         c.loop_start()
         if not self.connected.wait(timeout):
@@ -376,9 +439,10 @@ class PahoClient:
 def mqtt_client() -> Iterator[Callable[..., PahoClient]]:
     clients: list[PahoClient] = []
 
-    def make(broker: BrokerProcess, *, transport: str = "tcp", **kw: Any) -> PahoClient:
+    def make(broker: BrokerProcess, *, transport: str = "tcp", user: str | None = TESTER,
+             **kw: Any) -> PahoClient:
         port = broker.ws_port if transport == "websockets" else broker.port
-        client = PahoClient(broker.host, port, transport=transport, **kw)
+        client = PahoClient(broker.host, port, transport=transport, user=user, **kw)
         clients.append(client)
         return client
 

@@ -24,6 +24,7 @@ from click.testing import CliRunner
 from conftest import (
     BACKENDS,
     CONNACK_OK,
+    TESTER_LOGIN,
     BrokerProcess,
     PahoClient,
     connect_packet,
@@ -41,6 +42,7 @@ from edge.errors import ConfigError, EdgeError
 Factory = Callable[..., BrokerProcess]
 Clients = Callable[..., PahoClient]
 MOSQUITTO_CLIENTS = shutil.which("mosquitto_pub") and shutil.which("mosquitto_sub")
+LOGIN = ["-u", TESTER_LOGIN[0], "-P", TESTER_LOGIN[1]]  # mosquitto_pub/_sub as the tester
 ESTABLISHED = "01"
 
 
@@ -52,7 +54,7 @@ def raw_client(b: BrokerProcess, *, keepalive: int = 60, subscribe: str | None =
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)  # before connect: the window
     sock.settimeout(5.0)
     sock.connect((b.host, b.port))
-    sock.sendall(connect_packet(f"raw-{sock.getsockname()[1]}", keepalive))
+    sock.sendall(connect_packet(f"raw-{sock.getsockname()[1]}", keepalive, TESTER_LOGIN))
     assert sock.recv(4) == CONNACK_OK
     if subscribe:
         sock.sendall(subscribe_packet(subscribe))
@@ -98,10 +100,10 @@ def test_relay_paho_and_mosquitto_clients(broker: BrokerProcess, mqtt_client: Cl
     if not MOSQUITTO_CLIENTS:
         pytest.skip("mosquitto-clients not installed")
     subprocess.run(["mosquitto_pub", "-h", broker.host, "-p", str(broker.port), "-t", topic,
-                    "-m", "from mosquitto_pub"], check=True, timeout=10)
+                    "-m", "from mosquitto_pub", *LOGIN], check=True, timeout=10)
     assert sub.expect().payload == b"from mosquitto_pub"
     with subprocess.Popen(["mosquitto_sub", "-h", broker.host, "-p", str(broker.port), "-t", topic,
-                           "-C", "1", "-W", "5"], stdout=subprocess.PIPE) as ms:
+                           "-C", "1", "-W", "5", *LOGIN], stdout=subprocess.PIPE) as ms:
         deadline = time.monotonic() + 5
         while ms.poll() is None and time.monotonic() < deadline:  # until its SUBACK
             pub.publish(topic, b"to mosquitto_sub")

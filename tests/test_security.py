@@ -32,11 +32,13 @@ from conftest import (
     BACKENDS,
     HOST,
     MOSQUITTO,
+    TESTER,
     BrokerProcess,
     connect_packet,
     remaining_length,
     start_broker,
 )
+from conftest import PASSWORD as FIXTURE_PASSWORD
 from paho.mqtt.enums import CallbackAPIVersion
 
 from edge import ask, broker, config, limits, users
@@ -215,22 +217,32 @@ def test_anonymous_cannot_publish_raw_corrected_or_control(secure: Secured) -> N
     assert not [m for m in late.drain(QUIET) if m.payload.startswith(b"anonymous")]
 
 
-def test_anonymous_reads_only_the_corrected_stream_info_and_status(secure: Secured) -> None:
+def test_anonymous_reads_only_the_streams_info_and_status(secure: Secured) -> None:
     anon = secure.client()
-    codes = anon.subscribe("skeleton/corrected/#", "edge/info", "edge/status", "#",
-                           "skeleton/raw/+", "edge/control/reply/#", "edge/control")
-    assert codes[:3] == [0, 0, 0]
+    codes = anon.subscribe("skeleton/corrected/#", "skeleton/raw/+", "skeleton/rig/#",
+                           "edge/info", "edge/status", "#", "edge/control/reply/#",
+                           "edge/control", "edge/broker")
+    assert codes[:5] == [0] * 5
     if secure.broker.backend == "amqtt":  # refused at SUBSCRIBE; Mosquitto filters delivery
-        assert codes[3:] == [0x80] * 4
+        assert codes[5:] == [0x80] * 4
     daemon = secure.client("edge")
     cam = secure.client("cam1")
-    cam.publish("skeleton/raw/k1", b"raw frame")
     daemon.publish("edge/control/reply/x", b"a reply")
+    daemon.publish("edge/control", b"a request")
+    cam.publish("skeleton/raw/k1", b"raw frame")
+    daemon.publish("skeleton/rig/room", b"rig frame")
     daemon.publish("skeleton/corrected/k1", b"corrected frame")
-    assert anon.wait_for("skeleton/corrected/k1") == b"corrected frame"
-    seen = {(m.topic, bytes(m.payload)) for m in anon.drain(QUIET)}
-    assert ("skeleton/raw/k1", b"raw frame") not in seen
+    want = {("skeleton/corrected/k1", b"corrected frame"), ("skeleton/raw/k1", b"raw frame"),
+            ("skeleton/rig/room", b"rig frame")}
+    seen: set[tuple[str, bytes]] = set()
+    end = time.monotonic() + 5.0
+    while not want <= seen and time.monotonic() < end:
+        seen |= {(m.topic, bytes(m.payload)) for m in anon.drain(0.1)}
+    seen |= {(m.topic, bytes(m.payload)) for m in anon.drain(QUIET)}
+    assert ("skeleton/raw/k1", b"raw frame") in seen  # the raw overlay is public (issue 13)
+    assert ("skeleton/rig/room", b"rig frame") in seen
     assert ("edge/control/reply/x", b"a reply") not in seen
+    assert ("edge/control", b"a request") not in seen
 
 
 def test_sensor_publishes_only_its_own_raw_topic(secure: Secured) -> None:
@@ -461,22 +473,22 @@ def test_publish_rate_is_limited_per_client(tmp_path: Path) -> None:
     b = start_broker("amqtt", tmp_path, max_publish_rate=50.0, publish_burst=10)
     clients = []
     try:
-        clients.append(watch := Client(b.port))
-        watch.subscribe("edge/broker", "flood/#")
-        clients.append(flood := Client(b.port, bind=OTHER_HOST))
-        clients.append(local := Client(b.port))
+        clients.append(watch := Client(b.port, TESTER, FIXTURE_PASSWORD))
+        watch.subscribe("edge/broker", "skeleton/raw/+")
+        clients.append(flood := Client(b.port, "k2", FIXTURE_PASSWORD, bind=OTHER_HOST))
+        clients.append(local := Client(b.port, "k1", FIXTURE_PASSWORD))
         for i in range(40):
-            local.client.publish("flood/local", str(i))
+            local.client.publish("skeleton/raw/k1", str(i))
         for i in range(40):
-            flood.client.publish("flood/remote", str(i))
-        got: dict[str, int] = {"flood/local": 0, "flood/remote": 0}
+            flood.client.publish("skeleton/raw/k2", str(i))
+        got: dict[str, int] = {"skeleton/raw/k1": 0, "skeleton/raw/k2": 0}
         end = time.monotonic() + 10.0
-        while time.monotonic() < end and got["flood/remote"] < 40:
+        while time.monotonic() < end and got["skeleton/raw/k2"] < 40:
             with contextlib.suppress(queue.Empty):
                 m = watch.messages.get(timeout=0.5)
                 if m.topic in got:
                     got[m.topic] += 1
-        assert got == {"flood/local": 40, "flood/remote": 40}  # delayed, never lost
+        assert got == {"skeleton/raw/k1": 40, "skeleton/raw/k2": 40}  # delayed, never lost
         doc = json.loads(watch.wait_for("edge/broker", 5.0,
                                         lambda p: "rate_limited" in json.loads(p)["breaches"]))
         assert doc["breaches"]["rate_limited"] >= 20  # 40 sent, 10 burst, 50/s
@@ -504,7 +516,7 @@ def test_connections_per_address_are_limited(tmp_path: Path) -> None:
         for _ in range(5):  # loopback is exempt
             clients.append(c := Client(b.port))
             assert c.accepted
-        clients.append(watch := Client(b.port))
+        clients.append(watch := Client(b.port, TESTER, FIXTURE_PASSWORD))
         watch.subscribe("edge/broker")
         doc = json.loads(watch.wait_for("edge/broker", 5.0,
                                         lambda p: "per_address" in json.loads(p)["breaches"]))
@@ -532,7 +544,8 @@ def test_access_check() -> None:
 
 
 def test_access_load(tmp_path: Path) -> None:
-    assert users.Access.load(tmp_path / "none").open
+    with pytest.raises(ConfigError, match="does not exist"):  # never open by accident
+        users.Access.load(tmp_path / "none")
     write_users(tmp_path / "users")
     a = users.Access.load(tmp_path / "users", allow_anonymous=False)
     assert not a.open and set(a.users or {}) == set(ACCOUNTS) and not a.allow_anonymous
@@ -545,19 +558,33 @@ def test_rules_match_the_issue() -> None:
     cam = users.User("cam1", "sensor", "k1", "")
     daemon = users.User("edge", "daemon", "", "")
     admin = users.User("root", "admin", "", "")
-    for topic in ("skeleton/raw/k1", "skeleton/corrected/k1", "edge/control", "edge/status"):
+    bridge = users.User("unity1", "bridge", "", "")
+    for topic in ("skeleton/raw/k1", "skeleton/corrected/k1", "skeleton/rig/room",
+                  "edge/control", "edge/status", "edge/bridges/x"):
         assert not users.may_publish(None, topic)
-    for filt in ("skeleton/corrected/#", "skeleton/corrected/k1", "edge/info", "edge/status"):
-        assert users.may_subscribe(None, filt)
-    for filt in ("#", "skeleton/#", "skeleton/raw/+", "edge/control/reply/#", "edge/broker",
-                 "$SYS/broker/clients/connected", "edge/+"):
+    for filt in ("skeleton/corrected/#", "skeleton/corrected/k1", "skeleton/raw/+",
+                 "skeleton/raw/k1", "skeleton/rig/#", "skeleton/rig/room", "edge/info",
+                 "edge/status"):
+        assert users.may_subscribe(None, filt), filt
+    for filt in ("#", "skeleton/#", "skeleton/raw/#", "edge/control/reply/#", "edge/broker",
+                 "$SYS/broker/clients/connected", "edge/+", "edge/bridges/#"):
         assert not users.may_subscribe(None, filt), filt
     assert users.may_publish(cam, "skeleton/raw/k1")
     assert not users.may_publish(cam, "skeleton/raw/k2")
     assert not users.may_publish(cam, "skeleton/raw/+")
-    assert users.may_publish(daemon, "skeleton/corrected/k1/raw")
+    for topic in ("skeleton/corrected/k1", "skeleton/corrected/room", "skeleton/rig/room",
+                  "edge/calibration", "edge/bridges/unity1", "edge/status", "edge/info",
+                  "edge/control/reply/1"):
+        assert users.may_publish(daemon, topic), topic
+    assert not users.may_publish(daemon, "skeleton/raw/k1")
     assert users.may_subscribe(daemon, "edge/broker")
+    assert users.may_subscribe(daemon, "edge/#")
     assert users.may_publish(admin, "edge/control")
+    assert users.may_publish(admin, "edge/bridges/unity1")
+    assert not users.may_publish(admin, "skeleton/corrected/k1")
+    assert users.may_publish(bridge, "edge/bridges/unity1")
+    assert not users.may_publish(bridge, "edge/bridges/other")
+    assert not users.may_publish(bridge, "edge/control")
     assert users.may_subscribe(admin, "edge/control/reply/abc")
     assert not users.may_publish(admin, "skeleton/raw/k1")
 

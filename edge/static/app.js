@@ -110,7 +110,7 @@ function wantedTopics() {
   if (topics) {
     if (topics.status) want.add(topics.status);
     want.add(topics.corrected);
-    if (state.raw && topics.raw_mirror) want.add(topics.raw_mirror);
+    if (state.raw && topics.raw) want.add(topics.raw);
   }
   return want;
 }
@@ -121,7 +121,7 @@ function applyInfo(info) {
   state.topologies = indexTopologies(info.topologies);
   state.patterns = {
     corrected: topicPattern(info.topics.corrected),
-    raw: info.topics.raw_mirror ? topicPattern(info.topics.raw_mirror) : null,
+    raw: info.topics.raw ? topicPattern(info.topics.raw) : null,
   };
   for (const s of state.sensors.values()) {
     s.corrected.dirty = s.corrected.text !== null;
