@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import BrokerProcess, PahoClient
+from conftest import PASSWORD, BrokerProcess, PahoClient
 
 from edge import sensor
 from edge.cli import cli
@@ -94,7 +94,7 @@ def publisher(broker: BrokerProcess, mqtt_client: Callable[..., PahoClient]
     made: list[Publisher] = []
 
     def make(**kw: Any) -> Publisher:
-        p = Publisher(mqtt_client(broker), **kw)
+        p = Publisher(mqtt_client(broker, user="k1"), **kw)  # the sensor's own account
         made.append(p)
         return p
 
@@ -154,15 +154,20 @@ def test_corrected_stream_info_and_status(broker: BrokerProcess, daemon: DaemonP
     assert status["online"] is True
 
 
-def test_mirror_mosquitto_sub_and_websockets(broker: BrokerProcess, daemon: DaemonProcess,
-                                             publisher: Callable[..., Publisher],
-                                             mqtt_client: Callable[..., PahoClient]) -> None:
-    ws = mqtt_client(broker, transport="websockets")
+def test_raw_overlay_mosquitto_sub_and_websockets(broker: BrokerProcess, daemon: DaemonProcess,
+                                                  publisher: Callable[..., Publisher],
+                                                  mqtt_client: Callable[..., PahoClient]
+                                                  ) -> None:
+    """An anonymous viewer reads the corrected stream and, for its overlay, the raw one from
+    the sensor's own topic; under skeleton/corrected/ there is nothing but corrected frames."""
+    ws = mqtt_client(broker, transport="websockets", user=None)
     ws.subscribe("skeleton/corrected/#")
+    ws.subscribe("skeleton/raw/+")
     publisher()
     wait_for(ws, OUT)
-    mirrored = wait_for(ws, OUT + "/raw")
-    assert frame.parse(mirrored).bodies
+    assert frame.parse(wait_for(ws, RAW)).bodies
+    seen = {ws.expect(5.0).topic for _ in range(40)}
+    assert seen <= {OUT, RAW}, seen
     tool = shutil.which("mosquitto_sub")
     if tool is None:
         pytest.skip("mosquitto_sub not installed")
@@ -180,7 +185,7 @@ def test_bad_frames_are_dropped_counted_and_the_stream_goes_on(
     sub.subscribe("edge/status")
     publisher()
     wait_for(sub, OUT)
-    bad = mqtt_client(broker)
+    bad = mqtt_client(broker, user="k1")
     junk = [b"\x00\xff garbage", b"SKEL/1 seq=1 t=0\nbody 1\nHead 0 0", b"SKEL/1 seq=x t=1\n",
             b"SKEL/1 seq=1 t=0\nbody 1\nHead 0 0 nan T\n", b"SKEL/1 seq=1 t=0\n" + b"x" * 60000]
     for payload in junk:
@@ -211,7 +216,7 @@ def test_daemon_survives_a_broker_restart(broker: BrokerProcess, daemon: DaemonP
     broker.start()
     sub2 = mqtt_client(broker)
     sub2.subscribe(OUT)
-    p2 = mqtt_client(broker)
+    p2 = mqtt_client(broker, user="k1")
     stop = threading.Event()
     t = threading.Thread(target=sensor.run, args=(p2.client, RAW),
                          kwargs={"duration": 15.0, "stop": stop}, daemon=True)
@@ -250,19 +255,22 @@ def test_status_tune_and_persist(broker: BrokerProcess, daemon: DaemonProcess,
     time.sleep(1.2)  # a status interval with traffic
     runner = CliRunner()
     conn = ["--host", broker.host, "--port", str(broker.port)]
+    admin = [*conn, "--user", "admin", "--password", PASSWORD]  # tune needs the admin
     r = runner.invoke(cli, ["status", *conn, "--json"])
     assert r.exit_code == 0, r.output
     st = json.loads(r.output)
     assert st["healthy"] and st["status"]["sensors"]["k1"]["bodies"] == 2
     assert st["status"]["sensors"]["k1"]["in_hz"] > 10
-    r = runner.invoke(cli, ["tune", *conn, "process_noise=2.5", "gate=4"])
+    r = runner.invoke(cli, ["tune", *conn, "process_noise=2.5"])
+    assert r.exit_code != 0 and "admin" in r.output  # anonymous: refused, and told why
+    r = runner.invoke(cli, ["tune", *admin, "process_noise=2.5", "gate=4"])
     assert r.exit_code == 0, r.output
     assert "process_noise = 2.5" in r.output
     text = daemon.config_path.read_text()
     assert "process_noise = 2.5" in text and "status_interval = 0.5" in text
-    r = runner.invoke(cli, ["tune", *conn, "process_noise=-1"])
+    r = runner.invoke(cli, ["tune", *admin, "process_noise=-1"])
     assert r.exit_code != 0 and "pipeline.process_noise" in r.output
-    r = runner.invoke(cli, ["tune", *conn, "--show"])
+    r = runner.invoke(cli, ["tune", *admin, "--show"])
     assert "process_noise = 2.5" in r.output and "gate = 4.0" in r.output
     wait_for(sub, OUT, timeout=2.0)  # the output never stopped
 
@@ -298,7 +306,8 @@ def test_tuning_the_smoothing_changes_jitter_and_survives_a_restart(
         sub.subscribe(OUT)
         publisher(bodies=1, duration=30.0)
         wait_for(sub, OUT)
-        conn = ["--host", broker.host, "--port", str(broker.port)]
+        conn = ["--host", broker.host, "--port", str(broker.port), "--user", "admin",
+                "--password", PASSWORD]
         runner = CliRunner()
         r = runner.invoke(cli, ["tune", *conn, "process_noise=40", "noise_tracked=0.002",
                                 "blend=0"])

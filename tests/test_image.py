@@ -462,3 +462,32 @@ def test_usage() -> None:
     r = subprocess.run([str(BOOT_SCRIPT)], capture_output=True, text=True, check=False)
     assert r.returncode == 3
     assert "edge-image-boot boot" in r.stderr
+
+
+def test_the_host_check_names_every_package_docs_image_md_does(tmp_path: Path) -> None:
+    """scripts/build-image checks for, and docs/image.md names, the same host packages, with
+    arch-test (mmdebstrap needs it for a foreign architecture); a host without them is told
+    which packages to install (here: a PATH with none of their programs)."""
+    script = (REPO / "scripts/build-image").read_text()
+    listed = re.search(r'HOST_PACKAGES="([^"]*)"', script, re.S)
+    assert listed is not None
+    packages = listed.group(1).replace("\\\n", " ").split()
+    assert "arch-test" in packages
+    docs = (REPO / "docs/image.md").read_text()
+    line = re.search(r"`apt-get install ([^`]*)`", docs)
+    assert line is not None and line.group(1).split() == packages
+    checked = set(re.findall(r"^\s*need ([a-z0-9.-]+) ", script, re.M))
+    assert checked == set(packages)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for tool in ("bash", "sh", "sed", "grep", "cat", "mkdir", "dirname", "date", "id", "uname",
+                 "tr", "cut", "sort", "head", "tail", "wc", "printf", "env", "ls", "find"):
+        found = shutil.which(tool)
+        if found:
+            (bin_dir / tool).symlink_to(found)
+    r = subprocess.run(["bash", str(REPO / "scripts/build-image"), "--check"], cwd=REPO,
+                       capture_output=True, text=True, check=False,
+                       env={**os.environ, "PATH": str(bin_dir)})
+    assert r.returncode == 1, r.stderr
+    assert "missing host packages:" in r.stderr and "arch-test" in r.stderr, r.stderr
+    assert f"apt-get install {' '.join(packages)}" in r.stderr
