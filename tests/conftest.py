@@ -206,12 +206,18 @@ def _state_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     state = tmp_path_factory.mktemp("state")
     os.environ["XDG_STATE_HOME"] = str(state)
     os.environ.pop("STATE_DIRECTORY", None)
+    system = [p for p in SYSTEM_PATHS if not p.exists()]
     yield state
     for k, v in saved.items():
         if v is None:
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+    made = [p for p in system if p.exists()]  # a test ran with the default users_file?
+    assert not made, f"{made} appeared during the tests: give each test a users_file of its own"
+
+
+SYSTEM_PATHS = (Path("/etc/edge"), Path("/var/lib/edge"))  # never a test's to make
 
 
 # ---- broker subprocesses ----------------------------------------------------------------------

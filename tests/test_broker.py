@@ -17,6 +17,7 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -300,7 +301,7 @@ def test_restart_on_same_ports(broker: BrokerProcess, mqtt_client: Clients, topi
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_running_in_process(backend: str) -> None:
+def test_running_in_process(backend: str, tmp_path: Path) -> None:
     """``async with broker.running(cfg, http=True)`` listens on entry (MQTT, WebSockets and the
     viewer's HTTP) and frees every port on exit."""
     if backend == "mosquitto" and shutil.which("mosquitto") is None:
@@ -308,7 +309,8 @@ def test_running_in_process(backend: str) -> None:
     port, ws_port, http_port = free_port(), free_port(), free_port()
     cfg = config.with_overrides(config.Config(), {
         "broker.backend": backend, "broker.host": "127.0.0.1", "broker.port": port,
-        "broker.ws_port": ws_port, "http.host": "127.0.0.1", "http.port": http_port})
+        "broker.ws_port": ws_port, "http.host": "127.0.0.1", "http.port": http_port,
+        "broker.users_file": str(tmp_path / "users")})
 
     def get_config_json() -> Any:
         with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/config.json", timeout=5) as r:
@@ -330,7 +332,7 @@ def test_running_in_process(backend: str) -> None:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_port_in_use_is_an_error(backend: str) -> None:
+def test_port_in_use_is_an_error(backend: str, tmp_path: Path) -> None:
     """A port someone else listens on is an EdgeError (and Mosquitto is not taken as ready
     because that other listener answers)."""
     if backend == "mosquitto" and shutil.which("mosquitto") is None:
@@ -340,7 +342,8 @@ def test_port_in_use_is_an_error(backend: str) -> None:
         taken.listen()
         cfg = config.with_overrides(config.Config(), {
             "broker.backend": backend, "broker.host": "127.0.0.1",
-            "broker.port": taken.getsockname()[1], "broker.ws_port": 0})
+            "broker.port": taken.getsockname()[1], "broker.ws_port": 0,
+            "broker.users_file": str(tmp_path / "users")})
 
         async def main() -> None:
             async with broker.running(cfg):

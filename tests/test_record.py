@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 from click.testing import CliRunner
-from conftest import BrokerProcess, PahoClient
+from conftest import PASSWORD, BrokerProcess, PahoClient
 from test_daemon import OUT, RAW, Publisher, start_daemon, wait_for
 
 from edge.cli import cli
@@ -34,7 +34,7 @@ def test_record_clean_matches_live_and_replay_drives_the_daemon(
     try:
         sub = mqtt_client(amqtt_broker)
         sub.subscribe(OUT)
-        pub = Publisher(mqtt_client(amqtt_broker), bodies=2, duration=6.0)
+        pub = Publisher(mqtt_client(amqtt_broker, user="k1"), bodies=2, duration=6.0)
         wait_for(sub, OUT)
         rec = tmp_path / "session.jsonl"
         conn = ["--host", amqtt_broker.host, "--port", str(amqtt_broker.port)]
@@ -68,7 +68,8 @@ def test_record_clean_matches_live_and_replay_drives_the_daemon(
         stop = threading.Event()
         result: list[object] = []
         t = threading.Thread(target=lambda: result.append(CliRunner().invoke(
-            cli, ["replay", *conn, str(rec), "--speed", "2"])), daemon=True)
+            cli, ["replay", *conn, "--user", "k1", "--password", PASSWORD, str(rec),
+                  "--speed", "2"])), daemon=True)
         t.start()
         got = wait_for(sub2, OUT, timeout=10)
         assert frame.parse(got).bodies

@@ -119,7 +119,7 @@ def info(tcp: int, ws: int, http_port: int) -> dict[str, Any]:
     return {
         "name": "edge", "version": "0.1.0", "format": "SKEL/1", "rate": 60.0,
         "topics": {"raw": "skeleton/raw/+", "corrected": "skeleton/corrected/+",
-                   "raw_mirror": "skeleton/corrected/+/raw", "status": "edge/status",
+                   "status": "edge/status",
                    "control": "edge/control", "info": "edge/info"},
         "listeners": {"mqtt": tcp, "ws": ws, "http": http_port},
         "states": {"T": "tracked", "I": "inferred", "F": "fitted", "E": "estimated",
@@ -129,7 +129,7 @@ def info(tcp: int, ws: int, http_port: int) -> dict[str, Any]:
 
 
 class Publisher(threading.Thread):
-    """Retained edge/info, then kinect at 60 Hz (+ raw mirror at 30 Hz) and k1 at 30 Hz."""
+    """Retained edge/info, then kinect at 60 Hz (+ its raw frames at 30 Hz) and k1 at 30 Hz."""
 
     def __init__(self, tcp: int, ws: int, http_port: int) -> None:
         super().__init__(name="publisher", daemon=True)
@@ -153,7 +153,7 @@ class Publisher(threading.Thread):
                       frame.serialize(frame.Frame(n, t, tuple(bodies), {"src": str(n // 2)})))
             if n % 2 == 0:
                 raw = tuple(frame.Body(str(k), *pose(v2, t, k, raw=True)) for k in range(2))
-                c.publish("skeleton/corrected/kinect/raw",
+                c.publish("skeleton/raw/kinect",
                           frame.serialize(frame.Frame(n // 2, t, raw)))
                 body = frame.Body("0", *pose(v1, t, 0))
                 c.publish("skeleton/corrected/k1",
@@ -460,7 +460,8 @@ def test_viewer_against_edge_demo(page: Page, tmp_path: Path) -> None:
     tcp, ws, http_port = free_port(), free_port(), free_port()
     cfg = tmp_path / "edge.toml"
     # http.port in the file too: edge demo does not hand --http-port to its broker child (yet)
-    cfg.write_text(f"[broker]\nport = {tcp}\nws_port = {ws}\n\n"
+    cfg.write_text(f"[broker]\nport = {tcp}\nws_port = {ws}\n"
+                   f"users_file = \"{tmp_path / 'users'}\"\n\n"
                    f"[http]\nhost = \"127.0.0.1\"\nport = {http_port}\n")
     env = {**os.environ, "EDGE_CONFIG": str(cfg)}
     proc = subprocess.Popen(
