@@ -178,7 +178,9 @@ class Daemon:
             if verdict.reset:  # the sensor's clock changed: its filters start again
                 log.info("sensor %s: new clock; its filters start again", name,
                          extra={"sensor": name})
-                sensor.pipe = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
+                fresh = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
+                fresh.out_seq = sensor.pipe.out_seq  # its clients see one stream go on
+                sensor.pipe = fresh
             if verdict.restart:  # a body is elsewhere now: its filters start again
                 sensor.pipe.push(sanity.restart_frame(fr, verdict.restart), now)
             reason = sensor.pipe.push(fr, now)

@@ -34,7 +34,7 @@ import numpy as np
 import paho.mqtt.client as mqtt
 import pytest
 from click.testing import CliRunner
-from conftest import BACKENDS, HOST, BrokerProcess
+from conftest import BACKENDS, HOST, PASSWORD, BrokerProcess
 from paho.mqtt.enums import CallbackAPIVersion
 from test_daemon import start_daemon
 
@@ -49,8 +49,11 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # ---- real clients --------------------------------------------------------------------------
 
-def paho_client(port: int, client_id: str = "") -> mqtt.Client:
+def paho_client(port: int, client_id: str = "", user: str | None = None) -> mqtt.Client:
+    """A paho client, anonymous or one of the fixture's accounts (conftest.PASSWORD)."""
     c = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id, protocol=mqtt.MQTTv311)
+    if user is not None:
+        c.username_pw_set(user, PASSWORD)
     c.reconnect_delay_set(1, 2)  # paho reconnects by itself (loop_start); quickly, here
     c.on_socket_open = lambda _c, _u, s: s.setsockopt(socket.IPPROTO_TCP,
                                                       socket.TCP_NODELAY, 1)
@@ -149,7 +152,7 @@ class Sensor:
 
     def __init__(self, port: int, name: str = "k1", bodies: int = 2) -> None:
         self.topic = f"skeleton/raw/{name}"
-        self.c = paho_client(port, f"sensor-{name}-{os.getpid()}")
+        self.c = paho_client(port, f"sensor-{name}-{os.getpid()}", user=name)
         self.c.connect(HOST, port, 5)
         self.c.loop_start()
         self.stop = threading.Event()
@@ -266,7 +269,7 @@ def test_sensor_clock_jumps_reordering_and_duplicates(appliance: BrokerProcess, 
     b = appliance
     closing.append(start_daemon(b, tmp_path))
     closing.append(watch := Watch(b.port, ("skeleton/corrected/k3", "edge/status")))
-    pub = paho_client(b.port, "jumpy-sensor")
+    pub = paho_client(b.port, "jumpy-sensor", user="k3")
     pub.connect(HOST, b.port, 5)
     pub.loop_start()
     closing.append(pub.loop_stop)
@@ -320,13 +323,14 @@ def test_slow_subscriber_never_holds_the_stream(backend: str, tmp_path: Path,
     closing.append(stalled)
     from conftest import connect_packet, publish_packet, subscribe_packet
 
-    stalled.sendall(connect_packet("stalled", 60) + subscribe_packet("skeleton/corrected/#"))
+    stalled.sendall(connect_packet("stalled", 60) + subscribe_packet("skeleton/corrected/#")
+                    + subscribe_packet("skeleton/raw/+", packet_id=2))  # anonymous reads both
     flood = socket.create_connection((HOST, b.port))
     closing.append(flood)
-    flood.sendall(connect_packet("flood", 60))
+    flood.sendall(connect_packet("flood", 60, ("k2", PASSWORD)))  # a sensor's account
     rss = [_rss_mb(b)]
     for i in range(40):  # 2 MB for the stalled one's buffers, over 1.6 s
-        flood.sendall(publish_packet("skeleton/corrected/flood", b"z" * 50_000))
+        flood.sendall(publish_packet("skeleton/raw/k2", b"z" * 50_000))
         time.sleep(0.04)
         if i % 10 == 0:
             rss.append(_rss_mb(b))
@@ -473,7 +477,7 @@ def test_full_disk_tune_and_record_say_so_and_keep_the_old_files(
     watch.wait(10)
     _fill(full_disk)
     config_before, rec_before = cfg_path.read_bytes(), rec_path.read_bytes()
-    conn = ["--host", b.host, "--port", str(b.port)]
+    conn = ["--host", b.host, "--port", str(b.port), "--user", "admin", "--password", PASSWORD]
     r = CliRunner().invoke(cli, ["tune", *conn, "process_noise=2.5"])
     assert r.exit_code != 0 and "No space left on device" in r.output, r.output
     assert cfg_path.read_bytes() == config_before

@@ -265,6 +265,9 @@ def test_corpus_holds_the_property() -> None:
     spec.loader.exec_module(module)
     for p in sorted(CORPUS.iterdir()):
         module.check(p.read_bytes())
+        module.check_stream(p.read_bytes())  # between real frames: never a silenced sensor
+    poison = [p.name for p in CORPUS.glob("poison_*")]
+    assert len(poison) >= 6, poison  # issue 13: time, place and teleport cases are kept
 
 
 @pytest.mark.skipif(importlib.util.find_spec("atheris") is None,

@@ -53,19 +53,26 @@ def users_group() -> None:
 
 
 def _users_file(ctx: click.Context) -> str:
-    return load_config(ctx).broker.users_file
+    """The users file in force (``broker.users_file``, or the state directory's when that path
+    is not writable: ``edge.accounts.users_path``)."""
+    from edge import accounts
+
+    return str(accounts.users_path(load_config(ctx).broker))
 
 
 @users_group.command("add")
 @click.argument("name")
-@click.option("--role", type=click.Choice(["sensor", "daemon", "admin"]), required=True)
+@click.option("--role", type=click.Choice(["sensor", "bridge", "daemon", "admin"]), required=True,
+              help="sensor: publishes skeleton/raw/<sensor>; bridge: edge/bridges/<name>; "
+                   "admin: edge tune (docs/security.md).")
 @click.option("--sensor", default="", help="For role sensor: the <sensor> it may publish.")
 @click.option("--password", default=None,
               help="The password (default: generate one and print it once).")
 @click.pass_context
 def users_add(ctx: click.Context, name: str, role: str, sensor: str, password: str | None
               ) -> None:
-    """Add or replace an account (takes effect when the broker restarts)."""
+    """Add or replace an account (takes effect when the broker restarts), e.g. a camera:
+    edge users add kinect1 --role sensor --sensor kinect1."""
     from edge import users
 
     path = _users_file(ctx)
@@ -77,6 +84,7 @@ def users_add(ctx: click.Context, name: str, role: str, sensor: str, password: s
     click.echo(f"{name}: {role}{' for ' + sensor if sensor else ''} in {path}")
     if password is None:
         click.echo(f"password: {secret}")
+    click.echo("restart the broker (edge run, or systemctl restart edge-broker) to use it")
 
 
 @users_group.command("remove")
@@ -106,7 +114,8 @@ def users_list(ctx: click.Context) -> None:
 
     path = _users_file(ctx)
     if not Path(path).exists():
-        click.echo(f"{path} does not exist: the broker is open to everyone")
+        click.echo(f"{path} does not exist yet: the broker's first start makes it (with an "
+                   "admin account); until then nobody may publish")
         return
     try:
         found = users.load(path)
