@@ -171,9 +171,6 @@ class Daemon:
 
     def _push(self, name: str, sensor: Sensor, fr: frame.Frame, now: float) -> None:
         verdict = sensor.gate.check(fr, now)  # edge.core.sanity: no poison frame gets in
-        if verdict.reason:
-            self.drops.add(verdict.reason, name, verdict.detail, now)
-            return
         try:
             if verdict.reset:  # the sensor's clock changed: its filters start again
                 log.info("sensor %s: new clock; its filters start again", name,
@@ -181,8 +178,11 @@ class Daemon:
                 fresh = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
                 fresh.out_seq = sensor.pipe.out_seq  # its clients see one stream go on
                 sensor.pipe = fresh
-            if verdict.restart:  # a body is elsewhere now: its filters start again
+            if verdict.restart:  # a body is elsewhere for good: its filters start again
                 sensor.pipe.push(sanity.restart_frame(fr, verdict.restart), now)
+            if verdict.reason:
+                self.drops.add(verdict.reason, name, verdict.detail, now)
+                return
             reason = sensor.pipe.push(fr, now)
         except Exception as exc:  # a pipeline bug must not take the daemon (and its stream) down
             log.exception("pipeline error on a frame from %s", name, extra={"sensor": name})

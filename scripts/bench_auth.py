@@ -7,7 +7,7 @@ process (CPU is that process's user + system time, /proc/PID/stat):
 - ``amqtt``: plain amqtt 0.12, minimal plugin set, no accounts (the reference);
 - ``amqtt-stock-acl``: the same plus amqtt's stock ``TopicAccessControlListPlugin`` with the
   same rules (subscribe and publish ACLs for the anonymous user), which runs per delivered copy;
-- ``edge-open``: edge's guarded broker without a users file;
+- ``edge-open``: edge's guarded broker without accounts (``broker.open = true``);
 - ``edge-accounts``: edge's guarded broker with a users file: the publishers log in with the
   daemon's account (PBKDF2 at CONNECT), subscriptions and publishes are checked by edge's hooks.
 
@@ -72,7 +72,8 @@ def _stock_plugins() -> dict[str, Any]:
 def serve(variant: str, port: int, users_file: str) -> None:
     """The broker side of one run, until SIGTERM."""
     overrides = {"broker.host": HOST, "broker.port": port, "broker.ws_port": 0,
-                 "broker.max_connections": 1000, "broker.users_file": users_file}
+                 "broker.max_connections": 1000, "broker.users_file": users_file,
+                 "broker.open": variant == "edge-open"}
     cfg = config.with_overrides(config.Config(), overrides)
 
     async def main() -> None:

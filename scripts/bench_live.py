@@ -84,7 +84,8 @@ def scenario(backend: str, bodies: int, clients: int, duration: float) -> dict[s
     port = free_port()
     work = Path(tempfile.mkdtemp(prefix="edge-bench-"))
     cfgfile = work / "edge.toml"
-    cfgfile.write_text("[http]\nenabled = false\n[daemon]\nmirror_raw = false\n")
+    # the cost of the stream, not of accounts (scripts/bench-auth measures those): open
+    cfgfile.write_text("[http]\nenabled = false\n[broker]\nopen = true\n")
     log = open(work / "log", "wb")  # noqa: SIM115 - closed below
     base = [sys.executable, "-m", "edge", "--config", str(cfgfile)]
     broker = subprocess.Popen([*base, "broker", "--backend", backend, "--host", "127.0.0.1",

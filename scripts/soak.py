@@ -185,6 +185,7 @@ def soak(args: argparse.Namespace) -> int:
             users.add(users_file, f"cam-{name}", "sensor", name, f"pw-{name}")
     conf = work / "edge.toml"
     conf.write_text(f'[http]\nenabled = false\n\n[broker]\nusers_file = "{users_file}"\n'
+                    f'open = {"true" if args.open else "false"}\n'
                     f'max_connections = {args.clients + 50}\n\n[daemon]\nstatus_interval = 1.0\n'
                     + (f'\n[mqtt]\nusername = "{DAEMON[0]}"\npassword = "{DAEMON[1]}"\n'
                        if not args.open else ""))
@@ -326,7 +327,7 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=60.0, help="measured seconds")
     p.add_argument("--warmup", type=float, default=5.0)
     p.add_argument("--sample", type=float, default=10.0, help="seconds between CPU/RSS rows")
-    p.add_argument("--open", action="store_true", help="no users file: an open broker")
+    p.add_argument("--open", action="store_true", help="broker.open = true: no accounts")
     p.add_argument("--json", default=None, help="also write the results to this file")
     p.add_argument("--priority", type=int, default=None,
                    help="nice value for the broker and the daemon (e.g. -5; root for < 0)")

@@ -105,13 +105,13 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
             s = Sensor(make(topo) if make else SensorPipeline(pc, topo), topo, rec.t)
             sensors[name] = s
         verdict = s.gate.check(fr, rec.t)  # as the daemon does: no poison frame gets in
-        if verdict.reason:
-            stats.dropped[verdict.reason] += 1
-            continue
         if verdict.reset:
             s.pipe = make(topo) if make else SensorPipeline(pc, topo)
         if verdict.restart:
             s.pipe.push(sanity.restart_frame(fr, verdict.restart), rec.t)
+        if verdict.reason:
+            stats.dropped[verdict.reason] += 1
+            continue
         reason = s.pipe.push(fr, rec.t)
         if reason:
             stats.dropped[reason] += 1

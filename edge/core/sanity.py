@@ -13,7 +13,8 @@ says what to do with one frame (``Verdict``): drop it with a reason, or push it 
 starting the sensor's pipeline again, or restarting some bodies' filters). It never lets one
 frame move its own reference: a new clock is adopted only after ``resync_after`` consecutive
 frames agree on it (a sensor that restarted with a new clock), and a body's new place only
-after ``resync_after`` consecutive frames put it there (then only that body starts again).
+after ``resync_after`` consecutive frames put it there (then only that body starts again, at
+the frame after).
 
 The daemon calls it before ``SensorPipeline.push``, and ``edge.core.clean`` at the same place,
 so an offline run drops what the live one drops. Pure: no I/O, times in seconds, one clock per
@@ -61,8 +62,11 @@ class Limits:
 
 @dataclass(frozen=True)
 class Verdict:
-    """``reason``: drop the frame (counted under it); else push it, after a fresh pipeline when
-    ``reset`` (the sensor's clock changed) and after ``restart_frame(frame, restart)``."""
+    """Start a fresh pipeline first when ``reset`` (the sensor's clock changed); push
+    ``restart_frame(frame, restart)`` when ``restart`` names bodies whose filters must start
+    again (they moved for good); then drop the frame when ``reason`` (counted under it), else
+    push it. A restart comes with the reason ``teleport``: the next frame starts those bodies
+    afresh, so one output frame never holds a body both lost and back."""
 
     reason: str | None = None
     reset: bool = False
@@ -165,7 +169,10 @@ class Tracker:
             self.places[body_id] = _Place(c, t)
         for body_id in [b for b, p in self.places.items() if t - p.t > 2.0 or t < p.t - 2.0]:
             del self.places[body_id]
-        return Verdict(None, reset, tuple(restart))
+        if restart:  # this frame only ends the old tracks; the next one starts the new ones
+            return Verdict(TELEPORT, reset, tuple(restart),
+                           f"bodies {', '.join(restart)} moved for good: restarted")
+        return Verdict(None, reset)
 
 
 def restart_frame(fr: Frame, ids: tuple[str, ...]) -> Frame:
