@@ -70,7 +70,8 @@ def test_users_cli_add_list_remove(tmp_path: Path) -> None:
     r = run(cli, ["--config", str(cfg), "users", "add", "kin", "--role", "sensor",
                   "--sensor", "k1"])
     assert r.exit_code == 0, r.output
-    password = r.output.split("password: ")[1].strip()
+    password = r.output.split("password: ")[1].split()[0]
+    assert "restart the broker" in r.output
     assert users.verify(password, users.load(uf)["kin"].hash)
     assert oct(uf.stat().st_mode & 0o777) == "0o640"
     r = run(cli, ["--config", str(cfg), "users", "add", "boss", "--role", "admin",
@@ -85,6 +86,10 @@ def test_users_cli_add_list_remove(tmp_path: Path) -> None:
     assert run(cli, ["--config", str(cfg), "users", "remove", "kin"]).exit_code == 0
     assert run(cli, ["--config", str(cfg), "users", "remove", "kin"]).exit_code != 0
     assert list(users.load(uf)) == ["boss"]
+    r = run(cli, ["--config", str(cfg), "users", "add", "unity1", "--role", "bridge"])
+    assert r.exit_code == 0 and users.load(uf)["unity1"].role == "bridge"
+    r = run(cli, ["--config", str(cfg), "users", "add", "_edge-daemon", "--role", "daemon"])
+    assert r.exit_code != 0 and "edge's own" in r.output  # edge's own accounts are not a site's
 
 
 def test_bad_users_file_names_the_line(tmp_path: Path) -> None:
