@@ -289,7 +289,7 @@ def find_login(name: str) -> tuple[str, str] | None:
     return None
 
 
-def _with_login(cfg: config.Config, login: tuple[str, str]) -> config.Config:
+def with_login(cfg: config.Config, login: tuple[str, str]) -> config.Config:
     return replace(cfg, mqtt=replace(cfg.mqtt, username=login[0], password=login[1]))
 
 
@@ -299,12 +299,12 @@ def daemon_config(cfg: config.Config) -> config.Config:
         return cfg
     login = find_login(DAEMON)
     if login is None:
-        log.error("no credentials for edge's daemon account in %s: start the broker once "
+        log.warning("no credentials for edge's daemon account in %s: start the broker once "
                   "(edge broker or edge run makes them), or set mqtt.username and "
                   "mqtt.password; connecting anonymously (read only)",
                   " or ".join(str(d / "credentials") for d in _state_dirs()))
         return cfg
-    return _with_login(cfg, login)
+    return with_login(cfg, login)
 
 
 def admin_config(cfg: config.Config) -> config.Config:
@@ -313,7 +313,7 @@ def admin_config(cfg: config.Config) -> config.Config:
     if cfg.mqtt.username or not is_local(cfg.mqtt.host):
         return cfg
     login = find_login(ADMIN)
-    return cfg if login is None else _with_login(cfg, login)
+    return cfg if login is None else with_login(cfg, login)
 
 
 def missing_admin(cfg: config.Config) -> str:

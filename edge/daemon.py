@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import FORMAT, __version__, config, mqtt, service
+from edge import FORMAT, __version__, accounts, config, mqtt, service
 from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
@@ -347,7 +347,20 @@ class Daemon:
                 self.latency.append(now - s.unsent)
                 s.unsent = None
 
+    def _own_login(self) -> None:
+        """edge's own daemon account when no user is set and the broker is on this machine:
+        its first start makes it, and may come after this daemon's (edge.accounts)."""
+        m = self.cfg.mqtt
+        if m.username or self.cfg.broker.open or not accounts.is_local(m.host):
+            return
+        login = accounts.find_login(accounts.DAEMON)
+        if login is not None:
+            self.cfg = accounts.with_login(self.cfg, login)
+            self.client.username_pw_set(*login)
+            log.info("logged in as edge's own daemon account")
+
     def _connect(self) -> None:
+        self._own_login()
         m = self.cfg.mqtt
         try:
             self.client.connect(m.host, m.port, keepalive=m.keepalive)

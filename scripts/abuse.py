@@ -60,6 +60,7 @@ class Target:
     port: int
     pid: int | None = None
     rss: list[tuple[str, float]] = field(default_factory=list)
+    sensor: tuple[str, str] | None = None  # a sensor account (name = its sensor), for bad frames
 
     @contextlib.contextmanager
     def sock(self, linger_reset: bool = False) -> Iterator[socket.socket]:
@@ -73,11 +74,11 @@ class Target:
                     s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
             s.close()
 
-    def session(self, client_id: bytes) -> socket.socket:
-        """A connection with its CONNECT accepted."""
+    def session(self, client_id: bytes, login: tuple[str, str] | None = None) -> socket.socket:
+        """A connection with its CONNECT accepted (as ``login`` when given)."""
         s = socket.create_connection((self.host, self.port), TIMEOUT)
         s.settimeout(TIMEOUT)
-        s.sendall(connect(client_id))
+        s.sendall(wire.connect(client_id, 30, login) if login else connect(client_id))
         if recv_exactly(s, 4) != CONNACK_OK:
             s.close()
             raise ConnectionError("CONNECT refused")
@@ -251,7 +252,9 @@ def abrupt(t: Target, rng: random.Random, n: int) -> int:
 
 
 def bad_frames(t: Target, rng: random.Random, n: int) -> int:
-    """Raw-topic payloads that are not SKEL/1 frames: the daemon must drop every one."""
+    """Raw-topic payloads that are not SKEL/1 frames: the daemon must drop every one. Sent as
+    the sensor account when one is given (a broken camera app), else anonymously (which the
+    broker refuses: anonymous clients may not publish)."""
     junk = [b"", b"\x00\xff" * 50, b"SKEL/1\n", b"SKEL/1 seq=x t=0\n", b"SKEL/2 seq=1 t=0\n",
             b"SKEL/1 seq=1 t=nan\n", b"SKEL/1 seq=1 t=0\nbody 1\nHead 1 2\n",
             b"SKEL/1 seq=1 t=0\nbody 1\nHead inf 0 0 T\n", b"SKEL/1 seq=1 t=0\nbody 1\nbody 1\n",
@@ -259,11 +262,12 @@ def bad_frames(t: Target, rng: random.Random, n: int) -> int:
             b"SKEL/1 seq=1 t=0\n" + b"body x\n" * 100, "SKEL/1 seq=1 t=0 é\n".encode(),
             b"SKEL/1 seq=1 t=1e999\n", b"SKEL/1 seq=99999999999999999999999 t=0\n"]
     with contextlib.suppress(OSError):
-        s = t.session(b"bad-frames")
+        s = t.session(b"bad-frames", t.sensor)
+        topic = f"skeleton/raw/{t.sensor[0] if t.sensor else 'abuse'}".encode()
         with s:
             for k in range(n):
                 payload = junk[k % len(junk)] if k < len(junk) else rng.choice(junk)
-                s.sendall(publish(b"skeleton/raw/abuse", payload))
+                s.sendall(publish(topic, payload))
             drain(s, 0.1)
     return 1
 
@@ -311,8 +315,12 @@ def main() -> None:
     p.add_argument("--pid", type=int, default=None, help="the broker's pid, for its RSS")
     p.add_argument("--quick", action="store_true", help="a tenth of each attack")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--sensor", default=None, metavar="NAME:PASSWORD",
+                   help="a sensor account whose own raw topic gets the bad frames")
     args = p.parse_args()
-    target = Target(args.host, args.port, args.pid)
+    login = tuple(args.sensor.split(":", 1)) if args.sensor else None
+    target = Target(args.host, args.port, args.pid,
+                    sensor=(login[0], login[1]) if login and len(login) == 2 else None)
     if not target.serves():
         sys.exit(f"no broker serving on {args.host}:{args.port}")
     ok = run(target, args.rounds, 0.1 if args.quick else 1.0, args.seed)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, BrokerProcess
+from conftest import BACKENDS, PASSWORD, BrokerProcess
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
@@ -298,7 +298,7 @@ def test_abuse_leaves_both_serving_nothing_malformed(
         things.append(watch := Watch(b.port, ("skeleton/corrected/k1", "edge/status")))
         things.append(Sensor(b.port))
         watch.wait(20)
-        target = abuse.Target(b.host, b.port, b.pid)
+        target = abuse.Target(b.host, b.port, b.pid, sensor=("k1", PASSWORD))  # a broken camera
         lines: list[str] = []
         rss0 = _rss_mb(b)
         assert abuse.run(target, rounds=2, scale=0.3, out=lines.append), "\n".join(lines)

@@ -382,13 +382,13 @@ def test_daemon_ready_only_once_subscribed(manager: Manager, daemon: Callable[..
     b = BrokerProcess("amqtt", HOST, port, 0, tmp_path)
     b.start()
     try:
-        sensor = f"svc{os.getpid()}x{time.monotonic_ns() % 10**6}"
+        sensor = "k2"  # one of the fixture's sensor accounts (conftest.SENSORS)
         sub = PahoClient(HOST, port)
         sub.subscribe(f"skeleton/corrected/{sensor}")
         ready = manager.wait("READY", 15.0)
         assert ready, (tmp_path / "daemon0.log").read_text()
         # READY means subscribed: frames published right now already reach the pipeline
-        pub = PahoClient(HOST, port)
+        pub = PahoClient(HOST, port, user=sensor)
         for payload in _raw_frames(f"skeleton/raw/{sensor}", 6):
             pub.publish(f"skeleton/raw/{sensor}", payload)
             time.sleep(1 / 30)
@@ -443,7 +443,7 @@ def test_daemon_watchdog_status_and_a_stalled_loop(manager: Manager, daemon: Cal
 
 def _broker_argv(tmp_path: Path, port: int) -> list[str]:
     cfg = tmp_path / "broker.toml"
-    cfg.write_text("[http]\nenabled = false\n")
+    cfg.write_text(f'[http]\nenabled = false\n\n[broker]\nusers_file = "{tmp_path / "users"}"\n')
     return ["--config", str(cfg), "broker", "--backend", "amqtt", "--host", "127.0.0.1",
             "--port", str(port), "--ws-port", "0"]
 
