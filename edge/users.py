@@ -131,10 +131,17 @@ def load(path: str | os.PathLike[str]) -> dict[str, User]:
 
 
 def save(path: str | os.PathLike[str], users: dict[str, User]) -> None:
-    """Write the users file atomically, readable by its owner and group only."""
+    """Write the users file atomically, readable by its owner and group only. A file replaced
+    by root keeps its owner and group (the broker's service user must still read it)."""
     text = "# edge users: name:role:sensor:hash (edge users add/remove/list)\n"
     text += "".join(u.line() + "\n" for u in sorted(users.values(), key=lambda u: u.name))
+    try:
+        before = os.stat(path)
+    except OSError:
+        before = None
     atomic.write_text(path, text, mode=0o640)
+    if before is not None and os.geteuid() == 0:
+        os.chown(path, before.st_uid, before.st_gid)
 
 
 def add(path: str | os.PathLike[str], name: str, role: str, sensor: str, password: str) -> User:

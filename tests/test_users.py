@@ -122,3 +122,13 @@ def test_mosquitto_accepts_our_hashes(tmp_path: Path) -> None:
     finally:
         proc.terminate()
         proc.wait(5)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to give the file to another user")
+def test_root_editing_keeps_the_owner_the_service_reads_it_as(tmp_path: Path) -> None:
+    uf = tmp_path / "users"
+    users.add(uf, "kin", "sensor", "k1", "pw")
+    os.chown(uf, 65534, 65534)  # as if the broker's service user had made it
+    users.add(uf, "boss", "admin", "", "pw")  # root edits it (sudo edge users add)
+    st = uf.stat()
+    assert (st.st_uid, st.st_gid, st.st_mode & 0o777) == (65534, 65534, 0o640)
