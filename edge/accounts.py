@@ -309,11 +309,21 @@ def daemon_config(cfg: config.Config) -> config.Config:
 
 def admin_config(cfg: config.Config) -> config.Config:
     """``cfg`` with the local admin login for a client command run on the box itself, unless
-    a user was given or the broker is elsewhere; unchanged when it cannot be read."""
-    if cfg.mqtt.username or not is_local(cfg.mqtt.host):
+    a user was given or the broker is elsewhere; unchanged when it cannot be read, or when the
+    users file in force (``cfg.broker``) does not hold that password any more (a site changed
+    it): then the command goes on anonymously rather than be refused."""
+    if cfg.mqtt.username or cfg.broker.open or not is_local(cfg.mqtt.host):
         return cfg
     login = find_login(ADMIN)
-    return cfg if login is None else with_login(cfg, login)
+    if login is None:
+        return cfg
+    try:
+        account = users.load(users_path(cfg.broker)).get(login[0])
+    except (OSError, ConfigError):
+        return cfg
+    if account is None or not users.verify(login[1], account.hash):
+        return cfg
+    return with_login(cfg, login)
 
 
 def missing_admin(cfg: config.Config) -> str:
