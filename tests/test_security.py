@@ -45,9 +45,10 @@ from edge import ask, broker, config, limits, users
 from edge.errors import ConfigError
 
 OTHER_HOST = "127.0.0.2"  # a "remote" client on loopback: not exempt from the limits
-PASSWORDS = {"cam1": "pw-cam1", "cam2": "pw-cam2", "edge": "pw-daemon", "root": "pw-admin"}
+PASSWORDS = {"cam1": "pw-cam1", "cam2": "pw-cam2", "edge": "pw-daemon", "root": "pw-admin",
+             "unity1": "pw-bridge"}
 ACCOUNTS = {"cam1": ("sensor", "k1"), "cam2": ("sensor", "k2"), "edge": ("daemon", ""),
-            "root": ("admin", "")}
+            "root": ("admin", ""), "unity1": ("bridge", "")}
 QUIET = 0.4  # s to wait for a message that must not come (after one sent later came)
 
 
@@ -261,6 +262,34 @@ def test_sensor_publishes_only_its_own_raw_topic(secure: Secured) -> None:
             got[m.topic] = bytes(m.payload)
     assert got == want
     assert not [m for m in spy.drain(QUIET) if m.payload == b"cam1 trespassing"]
+
+
+def test_status_topics_bridges_and_rigs(secure: Secured) -> None:
+    """The daemon writes rig streams and edge/ status topics; a bridge its own edge/bridges/<id>
+    only; an admin any bridge's; anonymous none of them (issue 13)."""
+    admin = secure.client("root")
+    assert admin.subscribe("edge/#", "skeleton/rig/#") == [0, 0]
+    daemon = secure.client("edge")
+    bridge = secure.client("unity1")
+    anon = secure.client()
+    daemon.publish("edge/calibration", b"calibration by the daemon")
+    daemon.publish("skeleton/rig/room", b"rig by the daemon")
+    bridge.publish("edge/bridges/unity1", b"bridge's own")
+    bridge.publish("edge/bridges/other", b"bridge forging another")
+    bridge.publish("edge/control", b"bridge tuning")
+    anon.publish("edge/bridges/unity1", b"anonymous forging a bridge")
+    admin.publish("edge/bridges/other", b"admin's")
+    want = {("edge/calibration", b"calibration by the daemon"),
+            ("skeleton/rig/room", b"rig by the daemon"),
+            ("edge/bridges/unity1", b"bridge's own"), ("edge/bridges/other", b"admin's")}
+    seen: set[tuple[str, bytes]] = set()
+    end = time.monotonic() + 5.0
+    while not want <= seen and time.monotonic() < end:
+        seen |= {(m.topic, bytes(m.payload)) for m in admin.drain(0.1)}
+    seen |= {(m.topic, bytes(m.payload)) for m in admin.drain(QUIET)}
+    assert want <= seen, seen
+    forged = {b"bridge forging another", b"bridge tuning", b"anonymous forging a bridge"}
+    assert not {p for _, p in seen} & forged, seen
 
 
 def test_wrong_password_and_unknown_user_are_refused(secure: Secured) -> None:
