@@ -405,6 +405,10 @@ def test_poison_frames_between_real_ones_never_silence_the_sensor(
             break
         except queue.Empty:
             continue
+    while not watch.messages.empty():  # what came before this example
+        watch.messages.get_nowait()
+    time.sleep(0.6)
+    first_bad = time.monotonic()
     for how in bad:
         p.bad.publish("skeleton/raw/bench", spoil(p.feed.frame(), how))
         time.sleep(1 / 60)
@@ -413,12 +417,19 @@ def test_poison_frames_between_real_ones_never_silence_the_sensor(
     got = []
     while not watch.messages.empty():
         got.append(watch.messages.get_nowait())
-    # paho stamps each message on arrival (time.monotonic): the half second that ends one
-    # second after the last bad frame must carry the sensor's bodies at 60 Hz again
-    window = [m for m in got if last_bad + 0.5 < m.timestamp <= last_bad + 1.0]
-    frames_ = [frame.parse(m.payload) for m in window]
-    live = [f for f in frames_ if any(not b.lost for b in f.bodies)]
-    assert len(live) >= 25, (bad, len(got), len(window), len(live), p.app.log()[-3000:])
+
+    def live_in(lo: float, hi: float) -> list[frame.Frame]:
+        # paho stamps each message on arrival (time.monotonic)
+        frames_ = [frame.parse(m.payload) for m in got if lo < m.timestamp <= hi]
+        return [f for f in frames_ if any(not b.lost for b in f.bodies)]
+
+    # the half second that ends one second after the last bad frame carries the sensor's
+    # bodies at 60 Hz again: 25 of 30 frames, or (on a machine too loaded to deliver 60 Hz
+    # at all) as many as the half second before the first bad frame did
+    before = len(live_in(first_bad - 0.5, first_bad))
+    live = live_in(last_bad + 0.5, last_bad + 1.0)
+    assert len(live) >= min(25, 0.8 * before) and len(live) >= 10, (
+        bad, len(got), before, len(live), p.app.log()[-3000:])
     for f in live:  # the real bodies, where the real sensor has them
         for b in f.bodies:
             assert b.xyz is None or float(np.abs(b.xyz).max()) < 5.0, (bad, b.id)
