@@ -5,11 +5,12 @@ output tick (messages are stamped on arrival with the monotonic clock), then eve
 pipeline ticks and its frame is published, QoS 0, not retained. Output timing therefore comes
 from the monotonic clock, never from input; a stale frame is never queued (there is no queue).
 
-Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out, plus the validated
-raw frame mirrored on ``<corrected_prefix>/<sensor>/raw``; retained ``edge/info`` and
-``edge/status`` (will: offline); requests on ``edge/control`` (docs/topics.md). With two or
-more sensors, ``edge.fusion`` adds the fused stream ``<corrected_prefix>/<fusion.name>`` and the
-retained ``edge/calibration``.
+Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out (nothing else under
+that prefix but fused streams: a viewer overlays raw frames from ``<raw_prefix>/<sensor>``,
+which anyone may read); retained ``edge/info`` and ``edge/status`` (will: offline); requests on
+``edge/control`` (docs/topics.md). Every parsed raw frame passes ``edge.core.sanity`` before its
+pipeline. With two or more sensors, ``edge.fusion`` adds the fused stream
+``<corrected_prefix>/<fusion.name>`` and the retained ``edge/calibration``.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import FORMAT, __version__, config, fusion, mqtt, service
-from edge.core import frame, topology
+from edge import FORMAT, __version__, accounts, config, fusion, mqtt, service
+from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
 
@@ -60,6 +61,7 @@ class Sensor:
     """One sensor's pipeline and its counters."""
 
     pipe: SensorPipeline
+    gate: sanity.Tracker = field(default_factory=sanity.Tracker)
     frames_in: int = 0
     frames_out: int = 0
     last_arrival: float = 0.0
@@ -150,10 +152,13 @@ class Daemon:
         if msg.topic == CONTROL_TOPIC:
             self._control(msg.payload)
             return
+        self._raw(msg.topic[len(self.cfg.daemon.raw_prefix) + 1:], msg.payload, now)
+
+    def _raw(self, name: str, payload: bytes | bytearray, now: float) -> None:
+        """One raw frame of sensor ``name``: parsed, gated, pushed into its pipeline."""
         dc, pc = self.cfg.daemon, self.cfg.pipeline
-        name = msg.topic[len(dc.raw_prefix) + 1:]
         try:
-            fr = frame.parse(msg.payload, max_bodies=pc.max_bodies)
+            fr = frame.parse(payload, max_bodies=pc.max_bodies)
         except FrameError as exc:
             self.drops.add(exc.reason, name, str(exc), now)
             return
@@ -166,7 +171,22 @@ class Daemon:
             sensor = Sensor(SensorPipeline(pc, topo))
             self.sensors[name] = sensor
             log.info("new sensor %s (%s)", name, topo.name, extra={"sensor": name})
+        self._push(name, sensor, fr, now)
+
+    def _push(self, name: str, sensor: Sensor, fr: frame.Frame, now: float) -> None:
+        verdict = sensor.gate.check(fr, now)  # edge.core.sanity: no poison frame gets in
         try:
+            if verdict.reset:  # the sensor's clock changed: its filters start again
+                log.info("sensor %s: new clock; its filters start again", name,
+                         extra={"sensor": name})
+                fresh = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
+                fresh.out_seq = sensor.pipe.out_seq  # its clients see one stream go on
+                sensor.pipe = fresh
+            if verdict.restart:  # a body is elsewhere for good: its filters start again
+                sensor.pipe.push(sanity.restart_frame(fr, verdict.restart), now)
+            if verdict.reason:
+                self.drops.add(verdict.reason, name, verdict.detail, now)
+                return
             reason = sensor.pipe.push(fr, now)
         except Exception as exc:  # a pipeline bug must not take the daemon (and its stream) down
             log.exception("pipeline error on a frame from %s", name, extra={"sensor": name})
@@ -184,8 +204,6 @@ class Daemon:
                 self.drops.add("fusion_error", name, repr(exc), now)
         if sensor.unsent is None:
             sensor.unsent = now
-        if dc.mirror_raw:
-            self.client.publish(f"{dc.corrected_prefix}/{name}/raw", msg.payload, qos=0)
 
     def _broker_report(self, payload: bytes | bytearray) -> None:
         """Keep the broker's counters (edge/broker) for edge/status."""
@@ -270,7 +288,6 @@ class Daemon:
             "topics": {
                 "raw": f"{dc.raw_prefix}/+",
                 "corrected": f"{dc.corrected_prefix}/+",
-                "raw_mirror": f"{dc.corrected_prefix}/+/raw",
                 "status": STATUS_TOPIC,
                 "control": CONTROL_TOPIC,
                 "info": INFO_TOPIC,
@@ -379,7 +396,20 @@ class Daemon:
         elif self.connected:
             self.client.publish(f"{prefix}/{self.fused.name}", frame.serialize(out), qos=0)
 
+    def _own_login(self) -> None:
+        """edge's own daemon account when no user is set and the broker is on this machine:
+        its first start makes it, and may come after this daemon's (edge.accounts)."""
+        m = self.cfg.mqtt
+        if m.username or self.cfg.broker.open or not accounts.is_local(m.host):
+            return
+        login = accounts.find_login(accounts.DAEMON)
+        if login is not None:
+            self.cfg = accounts.with_login(self.cfg, login)
+            self.client.username_pw_set(*login)
+            log.info("logged in as edge's own daemon account")
+
     def _connect(self) -> None:
+        self._own_login()
         m = self.cfg.mqtt
         try:
             self.client.connect(m.host, m.port, keepalive=m.keepalive)

@@ -7,7 +7,7 @@ process (CPU is that process's user + system time, /proc/PID/stat):
 - ``amqtt``: plain amqtt 0.12, minimal plugin set, no accounts (the reference);
 - ``amqtt-stock-acl``: the same plus amqtt's stock ``TopicAccessControlListPlugin`` with the
   same rules (subscribe and publish ACLs for the anonymous user), which runs per delivered copy;
-- ``edge-open``: edge's guarded broker without a users file;
+- ``edge-open``: edge's guarded broker without accounts (``broker.open = true``);
 - ``edge-accounts``: edge's guarded broker with a users file: the publishers log in with the
   daemon's account (PBKDF2 at CONNECT), subscriptions and publishes are checked by edge's hooks.
 
@@ -36,7 +36,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_broker as bb
 
-from edge import broker, config, users
+from edge import broker, config, users, wire
 
 HOST = "127.0.0.1"
 DAEMON = ("edge", "bench-daemon-password")
@@ -47,7 +47,7 @@ def _connect(port: int, client_id: str, subscribe: str | None = None,
              login: tuple[str, str] | None = None) -> socket.socket:
     s = socket.create_connection((HOST, port))
     s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    s.sendall(broker.connect_packet(client_id, 60, login))
+    s.sendall(wire.connect(client_id.encode(), 60, login))
     ack = s.recv(4)
     assert ack == b"\x20\x02\x00\x00", f"CONNACK {ack.hex()}"
     if subscribe:
@@ -72,7 +72,8 @@ def _stock_plugins() -> dict[str, Any]:
 def serve(variant: str, port: int, users_file: str) -> None:
     """The broker side of one run, until SIGTERM."""
     overrides = {"broker.host": HOST, "broker.port": port, "broker.ws_port": 0,
-                 "broker.max_connections": 1000, "broker.users_file": users_file}
+                 "broker.max_connections": 1000, "broker.users_file": users_file,
+                 "broker.open": variant == "edge-open"}
     cfg = config.with_overrides(config.Config(), overrides)
 
     async def main() -> None:

@@ -382,13 +382,13 @@ def test_daemon_ready_only_once_subscribed(manager: Manager, daemon: Callable[..
     b = BrokerProcess("amqtt", HOST, port, 0, tmp_path)
     b.start()
     try:
-        sensor = f"svc{os.getpid()}x{time.monotonic_ns() % 10**6}"
+        sensor = "k2"  # one of the fixture's sensor accounts (conftest.SENSORS)
         sub = PahoClient(HOST, port)
         sub.subscribe(f"skeleton/corrected/{sensor}")
         ready = manager.wait("READY", 15.0)
         assert ready, (tmp_path / "daemon0.log").read_text()
         # READY means subscribed: frames published right now already reach the pipeline
-        pub = PahoClient(HOST, port)
+        pub = PahoClient(HOST, port, user=sensor)
         for payload in _raw_frames(f"skeleton/raw/{sensor}", 6):
             pub.publish(f"skeleton/raw/{sensor}", payload)
             time.sleep(1 / 30)
@@ -443,12 +443,12 @@ def test_daemon_watchdog_status_and_a_stalled_loop(manager: Manager, daemon: Cal
 
 def _broker_argv(tmp_path: Path, port: int) -> list[str]:
     cfg = tmp_path / "broker.toml"
-    cfg.write_text("[http]\nenabled = false\n")
+    cfg.write_text(f'[http]\nenabled = false\n\n[broker]\nusers_file = "{tmp_path / "users"}"\n')
     return ["--config", str(cfg), "broker", "--backend", "amqtt", "--host", "127.0.0.1",
             "--port", str(port), "--ws-port", "0"]
 
 
-@pytest.mark.skipif(not HAVE_BROKER, reason="edge/broker.py not written yet")
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
 def test_broker_ready_once_listening(manager: Manager, tmp_path: Path) -> None:
     port = free_port()
     p = _spawn(_broker_argv(tmp_path, port), _env(manager), tmp_path / "broker.log")
@@ -461,7 +461,7 @@ def test_broker_ready_once_listening(manager: Manager, tmp_path: Path) -> None:
         assert _stop(p) == 0
 
 
-@pytest.mark.skipif(not HAVE_BROKER, reason="edge/broker.py not written yet")
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
 def test_broker_not_ready_when_it_cannot_listen(manager: Manager, tmp_path: Path) -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
@@ -476,7 +476,7 @@ def test_broker_not_ready_when_it_cannot_listen(manager: Manager, tmp_path: Path
     assert manager.lines("READY") == []
 
 
-@pytest.mark.skipif(not HAVE_BROKER, reason="edge/broker.py not written yet")
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
 def test_broker_watchdog_and_stopping(manager: Manager, tmp_path: Path) -> None:
     """The broker unit has WatchdogSec= too: its event loop must ping (service.heartbeat)."""
     port = free_port()
