@@ -118,3 +118,51 @@ def test_oversize_and_non_ascii() -> None:
     with pytest.raises(FrameError) as info:
         frame.parse("SKEL/1 seq=1 t=0 name=é\n".encode())
     assert info.value.reason == "encoding"
+
+
+# ---- the one-pass parser against the line-by-line reference -------------------------------
+
+def _outcome(parse: object, data: bytes) -> object:
+    try:
+        f = parse(data)  # type: ignore[operator]
+    except FrameError as exc:
+        return ("error", str(exc), exc.reason)
+    return (f.seq, f.t, f.extra, [(b.id, None if b.xyz is None else b.xyz.tolist(),
+                                   None if b.state is None else b.state.tolist())
+                                  for b in f.bodies])
+
+
+def test_fast_path_takes_well_formed_frames() -> None:
+    """What the daemon and the serializer send is parsed in one pass, not by the fallback."""
+    rng = np.random.default_rng(3)
+    f = frame.Frame(5, 1.5, (_body("a", rng), frame.Body("b"), _body("c", rng)), {"src": "4"})
+    text = frame.serialize(f).decode()
+    fast = frame._parse_fast(text, 6)
+    assert fast is not None
+    assert _outcome(lambda _d: fast, b"") == _outcome(frame.parse_reference, text.encode())
+    partial = "SKEL/1 seq=1 t=0\nbody 9\nHead 0 1 2 T\nSpineBase 3 4 5 1\nbody 8 lost\n"
+    assert frame._parse_fast(partial, 6) is not None  # joints missing and out of order too
+
+
+MUTATIONS = ["", " ", "  ", "\n", "\n\n", "\r\n", "\t", "x", "nan", "inf", "1e999", "1_0", "-",
+             ".", "body", "body 1", "lost", "Head", "T", "Q", "0x10", "١", "é", "\x00", "\x1c"]
+
+
+@settings(max_examples=400, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 7),
+       edits=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 6),
+                                st.sampled_from(MUTATIONS)), max_size=3))
+def test_fast_parser_answers_as_the_reference(seed: int, n: int,
+                                              edits: list[tuple[int, int, str]]) -> None:
+    """Well-formed frames with a few bytes replaced: the same frame, or the same error."""
+    rng = np.random.default_rng(seed)
+    bodies = tuple(frame.Body(str(i)) if rng.random() < 0.2 else _body(str(i), rng)
+                   for i in range(n))
+    text = frame.serialize(frame.Frame(seed, 0.5, bodies[:6])).decode()
+    if n == 7:  # one body too many, by hand
+        text += "body 99\nHead 0 0 1 T\n"
+    for where, cut, new in edits:
+        at = where % (len(text) + 1)
+        text = text[:at] + new + text[at + cut:]
+    data = text.encode("utf-8")
+    assert _outcome(frame.parse, data) == _outcome(frame.parse_reference, data)

@@ -75,7 +75,11 @@ def raw_texts(draw: st.DrawFn) -> str:
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(raw_texts())
 def test_parser_on_structured_mutations(text: str) -> None:
-    """Refused with a FrameError, or a frame that serializes to text that parses again."""
+    """Refused with a FrameError, or a frame that serializes to text that parses again; the
+    one-pass parser answers as the reference parser does."""
+    from check import same_as_reference
+
+    same_as_reference(text.encode("utf-8"))
     try:
         f = frame.parse(text.encode("utf-8"))
     except FrameError as exc:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, lru_cache
 
 import numpy as np
 import numpy.typing as npt
@@ -104,16 +104,145 @@ def _header(line: str) -> tuple[int, float, dict[str, str]]:
 def parse(
     payload: bytes | bytearray | str, *, max_bodies: int = MAX_BODIES, max_bytes: int = MAX_BYTES
 ) -> Frame:
-    """Parse one SKEL/1 message. Raises FrameError naming the line and the problem."""
+    """Parse one SKEL/1 message. Raises FrameError naming the line and the problem.
+
+    A well-formed message is parsed in one pass over the whole text (``_parse_fast``); anything
+    that pass does not accept goes to the line-by-line reference parser, which gives the same
+    result or the error naming the line, so both paths answer alike.
+    """
+    text = _text(payload, max_bytes)
+    fast = _parse_fast(text, max_bodies)
+    return fast if fast is not None else _parse_lines(text, max_bodies)
+
+
+def parse_reference(
+    payload: bytes | bytearray | str, *, max_bodies: int = MAX_BODIES, max_bytes: int = MAX_BYTES
+) -> Frame:
+    """``parse`` by the line-by-line reference parser alone (tests and fuzzers compare both)."""
+    return _parse_lines(_text(payload, max_bytes), max_bodies)
+
+
+def _text(payload: bytes | bytearray | str, max_bytes: int) -> str:
     if len(payload) > max_bytes:
         raise FrameError(f"message of {len(payload)} bytes exceeds {max_bytes}", "oversize")
     if isinstance(payload, (bytes, bytearray)):
         try:
-            text = payload.decode("ascii")
+            return payload.decode("ascii")
         except UnicodeDecodeError:
             raise FrameError("message is not ASCII text", "encoding") from None
+    return payload
+
+
+# Whitespace other than space and newline sends a message to the reference parser, so the fast
+# path can split lines on "\n" alone, as str.splitlines would.
+_ODD_SPACE = ("\t", "\r", "\x0b", "\x0c", "\x1c", "\x1d", "\x1e", "\x1f")
+
+
+@cache
+def _in_order(n_joints: int) -> list[int]:
+    return list(range(n_joints))
+
+
+class _UnplainError(Exception):
+    """A message the one-pass parser leaves to the reference parser."""
+
+
+def _parse_fast(text: str, max_bodies: int) -> Frame | None:
+    """The whole message at once (``_one_pass``), or None when it is not plainly well-formed:
+    then the reference parser decides, and names the line when it is wrong."""
+    try:
+        return _one_pass(text, max_bodies)
+    except (_UnplainError, KeyError, ValueError):
+        return None
+
+
+def _one_pass(text: str, max_bodies: int) -> Frame:
+    """The whole message at once; ``_UnplainError`` (or KeyError, ValueError) when it is not
+    plainly well-formed.
+
+    Body blocks are found by splitting on ``"\\nbody "``; each block's joint lines are split
+    once into tokens whose positions say what they are; the coordinates of all bodies are
+    converted in one call and written into one ``(bodies, J, 3)`` array whose
+    rows the bodies view. Every check of the reference parser is made.
+    """
+    if not text or not text.isascii() or any(c in text for c in _ODD_SPACE):
+        raise _UnplainError
+    chunks = text.split("\nbody ")
+    head, _, before = chunks[0].partition("\n")
+    if before.strip():
+        raise _UnplainError
+    seq, t, extra = _header(head)  # the reference parser fails the same way on line 1
+    topo = topology.get_checked(extra.get("topo", "kinect_v2"))
+    if len(chunks) - 1 > max_bodies:
+        raise _UnplainError
+    index = topo.index
+    ids: list[str] = []
+    lost: list[bool] = []
+    xs: list[str] = []
+    ys: list[str] = []
+    zs: list[str] = []
+    rows: list[list[int]] = []
+    codes: list[int] = []
+    for chunk in chunks[1:]:
+        line, _, block = chunk.partition("\n")
+        head_words = line.split()
+        if len(head_words) == 2 and head_words[1] == "lost":
+            if block.strip():
+                raise _UnplainError
+            ids.append(head_words[0])
+            lost.append(True)
+            continue
+        if len(head_words) != 1:
+            raise _UnplainError
+        if block and not block.endswith("\n"):
+            block += "\n"
+        # "J x y z s\n" lines become the tokens J x y z s "\n": six per line, exactly when
+        # every line has five fields between single spaces (an empty field fails below)
+        cells = block.replace("\n", " \n ").split(" ")
+        n = len(cells) // 6
+        if len(cells) != 6 * n + 1 or cells[5::6].count("\n") != n:
+            raise _UnplainError
+        del cells[-1]  # the "" after the last newline
+        joints = [index[name] for name in cells[0::6]]
+        if len(set(joints)) != len(joints):
+            raise _UnplainError
+        codes += [STATE_OF[c] for c in cells[4::6]]
+        xs += cells[1::6]
+        ys += cells[2::6]
+        zs += cells[3::6]
+        rows.append(joints)
+        ids.append(head_words[0])
+        lost.append(False)
+    # numpy converts each str as float() does; one call for every coordinate of the frame
+    columns = np.array(xs + ys + zs, dtype=np.float64).reshape(3, -1)
+    if len(set(ids)) != len(ids):
+        raise _UnplainError
+    n_tracked, n_joints = len(rows), topo.n_joints
+    if xs and not np.isfinite(columns).all():
+        raise _UnplainError
+    if all(r == _in_order(n_joints) for r in rows):  # every joint, in wire order: no scatter
+        xyz = columns.T.reshape(n_tracked, n_joints, 3)
+        state = np.array(codes, dtype=np.int8).reshape(n_tracked, n_joints)
     else:
-        text = payload
+        xyz = np.zeros((n_tracked, n_joints, 3))
+        state = np.zeros((n_tracked, n_joints), dtype=np.int8)
+        b_of = np.repeat(np.arange(n_tracked), [len(r) for r in rows])
+        j_of = np.array([j for r in rows for j in r], dtype=np.intp)
+        xyz[b_of, j_of] = columns.T
+        state[b_of, j_of] = codes
+    bodies: list[Body] = []
+    k = 0
+    for body_id, gone in zip(ids, lost, strict=True):
+        if gone:
+            bodies.append(Body(body_id))
+        else:
+            bodies.append(Body(body_id, xyz[k], state[k]))
+            k += 1
+    return Frame(seq, t, tuple(bodies), extra)
+
+
+def _parse_lines(text: str, max_bodies: int) -> Frame:
+    """The reference parser, one line at a time: every check in order, each error named."""
     lines = text.splitlines()
     if not lines:
         raise FrameError("line 1: empty message", "header")
@@ -172,26 +301,40 @@ def parse(
     return Frame(seq, t, tuple(bodies), extra)
 
 
-@cache
-def _body_format(name: str) -> str:
-    joints = topology.get(name).joints
-    return "\n".join(f"{j} %.4f %.4f %.4f %s" for j in joints)
+_LETTER = np.array(list(LETTERS), dtype=object)
+
+
+@lru_cache(maxsize=256)
+def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
+    """The %-format of a frame's bodies: ``lost`` says which are lost, in order."""
+    joints = "".join(f"\n{j} %.4f %.4f %.4f %s" for j in topology.get(name).joints)
+    return "".join("\nbody %s lost" if gone else "\nbody %s" + joints for gone in lost) + "\n"
 
 
 def serialize(frame: Frame) -> bytes:
-    """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips."""
+    """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips.
+
+    One format call for the whole frame: the cells of all tracked bodies (id, then x y z state
+    per joint) are laid out in one object array and formatted at once.
+    """
     head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
     head.extend(f"{k}={v}" for k, v in frame.extra.items())
-    out = [" ".join(head)]
-    fmt = _body_format(frame.topology)
-    for body in frame.bodies:
-        if body.xyz is None or body.state is None:
-            out.append(f"body {body.id} lost")
-            continue
-        out.append(f"body {body.id}")
-        cells: list[object] = []
-        letters = [LETTERS[s] for s in body.state.tolist()]
-        for (x, y, z), s in zip(body.xyz.tolist(), letters, strict=True):
-            cells += (x, y, z, s)
-        out.append(fmt % tuple(cells))
-    return ("\n".join(out) + "\n").encode("ascii")
+    bodies = frame.bodies
+    lost = tuple(b.xyz is None or b.state is None for b in bodies)
+    tracked = [b for b, gone in zip(bodies, lost, strict=True) if not gone]
+    if not tracked:
+        return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(
+            b.id for b in bodies)).encode("ascii")
+    n_joints = topology.get(frame.topology).n_joints
+    cells = np.empty((len(tracked), 1 + 4 * n_joints), dtype=object)
+    cells[:, 0] = [b.id for b in tracked]
+    grid = cells[:, 1:].reshape(len(tracked), n_joints, 4)
+    grid[:, :, :3] = np.stack([b.xyz for b in tracked])  # type: ignore[misc]
+    grid[:, :, 3] = _LETTER[np.stack([b.state for b in tracked])]  # type: ignore[misc]
+    if any(lost):
+        rows = iter(cells.tolist())
+        values = [x for b, gone in zip(bodies, lost, strict=True)
+                  for x in ((b.id,) if gone else next(rows))]
+    else:
+        values = cells.ravel().tolist()
+    return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(values)).encode("ascii")
