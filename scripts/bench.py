@@ -1,23 +1,40 @@
-"""Per-frame cost of the core, side by side in one run (see docs/performance.md).
+"""The core's cost, today's code against the code at BASE, side by side in one run.
 
-parse / push (correct + filter) / tick (predict + hold lengths) / serialize, for 1 and 6
-bodies, and the same Kalman filter written as a plain per-joint loop beside the bank.
+1. Per frame: parse / push (correct + filter) / tick (predict + hold lengths) / serialize, for 1
+   and 6 bodies, by this checkout's ``edge.core`` and by BASE's, loaded from git into a temporary
+   package (``git show BASE:edge/core/...``) so both are measured in the same process.
+2. Whole process: ``edge clean`` on a 6-person recording (the sensor stand-in, 30 Hz in, 60 Hz
+   out), as a subprocess, for this checkout, for BASE (its tree from ``git archive``) and for a
+   plain numpy implementation of the paper's method (``scripts/paper_numpy.py``): CPU seconds
+   (user + sys) minus the same program's start-up on a one-frame recording, per raw body-frame.
+3. The Kalman bank against the same filter written as a per-joint loop.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
+import os
+import random
+import resource
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
+import types
 from collections.abc import Callable
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 
-from edge import config, importers
-from edge.core import frame, topology
-from edge.core.pipeline import SensorPipeline
+from edge import config, importers, sensor
+from edge.core import frame, pipeline, topology
 
 ROOT = Path(__file__).resolve().parents[1]
+BASE = "2464c1e"  # the code issue 14 started from
 
 
 def best(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
@@ -52,38 +69,132 @@ class JointFilter:
         self.P = (np.eye(6) - K @ self.H) @ self.P
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--n", type=int, default=2000, help="calls per measurement")
-    args = ap.parse_args()
-    topo = topology.get()
+def base_core(base: str, into: Path) -> types.SimpleNamespace:
+    """BASE's ``edge.core`` as the package ``edge_base.core`` (imports rewritten), loaded."""
+    tar = subprocess.run(["git", "archive", base, "edge/core"], cwd=ROOT, capture_output=True,
+                         check=True).stdout
+    with tarfile.open(fileobj=BytesIO(tar)) as t:
+        t.extractall(into, filter="data")
+    pkg = into / "edge_base"
+    (into / "edge").rename(pkg)
+    (pkg / "__init__.py").write_text("")
+    for f in pkg.rglob("*.py"):
+        f.write_text(f.read_text().replace("edge.core", "edge_base.core"))
+    sys.path.insert(0, str(into))
+    mods = {m: importlib.import_module(f"edge_base.core.{m}")
+            for m in ("frame", "topology", "pipeline")}
+    return types.SimpleNamespace(**mods)
+
+
+def per_frame(core: types.SimpleNamespace, n: int) -> dict[int, tuple[float, ...]]:
+    """µs per call of parse / push / tick / serialize with ``core``, for 1 and 6 bodies."""
+    fr, topo = core.frame, core.topology.get()
     recs = list(importers.laban(ROOT / "tests/data/Ges01_wavehand.csv"))
-    frames = [frame.parse(r.payload) for r in recs]
-    print(f"{'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} {'serialize':>10}  (µs per frame)")
+    frames = [fr.parse(r.payload) for r in recs]
+    out: dict[int, tuple[float, ...]] = {}
     for nb in (1, 6):
-        bodies = [tuple(frame.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
-                        for i in range(nb)) for f in frames]
-        seq = [frame.Frame(k, f.t, b) for k, (f, b) in enumerate(zip(frames, bodies,
-                                                                     strict=True))]
-        payloads = [frame.serialize(f) for f in seq]
-        pipe = SensorPipeline(config.Pipeline(), topo)
+        seq = [fr.Frame(k, f.t, tuple(fr.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
+                                      for i in range(nb))) for k, f in enumerate(frames)]
+        payloads = [fr.serialize(f) for f in seq]
+        pipe = core.pipeline.SensorPipeline(config.Pipeline(), topo)
         state = {"k": 0, "t": 0.0}
 
-        def push() -> None:
+        def push(pipe: object = pipe, seq: list[object] = seq) -> None:
             k = state["k"] = state["k"] + 1
             state["t"] += 1 / 30
             f = seq[int(k) % len(seq)]
-            pipe.push(frame.Frame(int(k), state["t"], f.bodies), state["t"])
+            pipe.push(fr.Frame(int(k), state["t"], f.bodies), state["t"])  # type: ignore
 
         for _ in range(50):
             push()
-        out = pipe.tick(state["t"])
-        assert out is not None
-        t_parse = best(lambda: frame.parse(payloads[5]), args.n)
-        t_push = best(push, args.n)
-        t_tick = best(lambda: pipe.tick(state["t"] + 0.01), args.n)
-        t_ser = best(lambda: frame.serialize(out), args.n)
-        print(f"{nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f}")
+        result = pipe.tick(state["t"])
+        assert result is not None
+        out[nb] = (best(lambda p=payloads[5]: fr.parse(p), n), best(push, n),
+                   best(lambda pipe=pipe: pipe.tick(state["t"] + 0.01), n),
+                   best(lambda r=result: fr.serialize(r), n))
+    return out
+
+
+def recording(path: Path, bodies: int, seconds: float) -> int:
+    """A stand-in recording: ``bodies`` people at 30 Hz, arrivals 20–30 ms after capture."""
+    stand_in, rng = sensor.StandIn(bodies), random.Random(0)
+    n = int(seconds * 30)
+    with path.open("w") as f:
+        for k in range(n):
+            payload = frame.serialize(stand_in.frame_at(k / 30)).decode()
+            f.write(json.dumps({"t": round(k / 30 + 0.02 + rng.uniform(0, 0.01), 6),
+                                "topic": "skeleton/raw/bench", "payload": payload}) + "\n")
+    return n
+
+
+def cpu_of(argv: list[str], env: dict[str, str] | None = None) -> float:
+    """CPU seconds (user + sys) of one run of ``argv`` as a child process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run(argv, check=True, env=env, stdout=subprocess.DEVNULL, cwd=tempfile.gettempdir())
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def whole_process(work: Path, seconds: float, repeats: int) -> dict[str, tuple[float, float]]:
+    """µs of CPU per raw body-frame, start-up subtracted (best and worst of ``repeats``)."""
+    rec, one = work / "six.jsonl", work / "one.jsonl"
+    n = recording(rec, 6, seconds) * 6
+    one.write_text(rec.read_text().splitlines()[0] + "\n")
+    tree = work / "tree"
+    tar = subprocess.run(["git", "archive", BASE, "edge"], cwd=ROOT, capture_output=True,
+                         check=True).stdout
+    with tarfile.open(fileobj=BytesIO(tar)) as t:
+        t.extractall(tree, filter="data")
+    py = sys.executable
+    env_base = {**os.environ, "PYTHONPATH": str(tree)}
+    env_now = {**os.environ, "PYTHONPATH": str(ROOT)}
+    runs: dict[str, tuple[list[str], dict[str, str]]] = {
+        "paper (numpy)": ([py, str(ROOT / "scripts/paper_numpy.py")], env_now),
+        f"edge clean at {BASE}": ([py, "-m", "edge", "clean"], env_base),
+        "edge clean now": ([py, "-m", "edge", "clean"], env_now),
+    }
+    got: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(repeats):  # interleaved, so machine load hits each alike
+        for name, (argv, env) in runs.items():
+            start = cpu_of([*argv, str(one), str(work / "o1.jsonl")], env)
+            full = cpu_of([*argv, str(rec), str(work / "o.jsonl")], env)
+            got[name].append((full - start) / n * 1e6)
+    return {k: (min(v), max(v)) for k, v in got.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=2000, help="calls per measurement")
+    ap.add_argument("--seconds", type=float, default=60.0,
+                    help="length of the 6-person recording for the whole-process run")
+    ap.add_argument("--repeats", type=int, default=3, help="whole-process runs of each")
+    args = ap.parse_args()
+    topo = topology.get()
+    with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
+        then = per_frame(base_core(BASE, Path(tmp)), args.n)
+        now = per_frame(types.SimpleNamespace(frame=frame, topology=topology,
+                                              pipeline=pipeline), args.n)
+        cols = ("parse", "push", "tick", "serialize")
+        print(f"µs per frame, best of 5 × {args.n} calls: {BASE} → now (speed-up)")
+        print(f"{'bodies':>6} " + " ".join(f"{c:>22}" for c in cols))
+        for nb in (1, 6):
+            cells = [f"{a:7.1f} → {b:6.1f} ({a / b:4.1f}×)" for a, b in
+                     zip(then[nb], now[nb], strict=True)]
+            print(f"{nb:>6} " + " ".join(f"{c:>22}" for c in cells))
+        print(f"{'6 / 1':>6} " + " ".join(
+            f"{then[6][i] / then[1][i]:11.1f}× → {now[6][i] / now[1][i]:4.1f}×" for i in range(4)))
+        frame_then, frame_now = (sum(then[6]) + sum(then[6][2:])) / 6, (
+            sum(now[6]) + sum(now[6][2:])) / 6
+        print(f"per raw body-frame, 6 bodies (parse + push + 2 × (tick + serialize)) / 6: "
+              f"{frame_then:.1f} → {frame_now:.1f} µs")
+
+        print(f"\nedge clean as a whole process, 6 people × {args.seconds:g} s at 30 Hz in, "
+              f"60 Hz out: CPU µs per raw body-frame, start-up subtracted "
+              f"(best–worst of {args.repeats})")
+        res = whole_process(Path(tmp), args.seconds, args.repeats)
+        paper = res["paper (numpy)"][0]
+        for name, (lo, hi) in res.items():
+            print(f"  {name:<24} {lo:7.1f}–{hi:<7.1f} paper/this {paper / lo:4.1f}×")
 
     # the same filter: one bank over 25 joints against 25 per-joint filter objects
     rng = np.random.default_rng(0)

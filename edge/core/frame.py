@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
+from itertools import chain
 
 import numpy as np
 import numpy.typing as npt
@@ -301,9 +302,6 @@ def _parse_lines(text: str, max_bodies: int) -> Frame:
     return Frame(seq, t, tuple(bodies), extra)
 
 
-_LETTER = np.array(list(LETTERS), dtype=object)
-
-
 @lru_cache(maxsize=256)
 def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
     """The %-format of a frame's bodies: ``lost`` says which are lost, in order."""
@@ -314,27 +312,17 @@ def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
 def serialize(frame: Frame) -> bytes:
     """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips.
 
-    One format call for the whole frame: the cells of all tracked bodies (id, then x y z state
-    per joint) are laid out in one object array and formatted at once.
+    One format call for the whole frame; its cells (body id, then x y z state per joint) are
+    laid out by C-level zips of each body's columns.
     """
     head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
     head.extend(f"{k}={v}" for k, v in frame.extra.items())
-    bodies = frame.bodies
-    lost = tuple(b.xyz is None or b.state is None for b in bodies)
-    tracked = [b for b, gone in zip(bodies, lost, strict=True) if not gone]
-    if not tracked:
-        return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(
-            b.id for b in bodies)).encode("ascii")
-    n_joints = topology.get(frame.topology).n_joints
-    cells = np.empty((len(tracked), 1 + 4 * n_joints), dtype=object)
-    cells[:, 0] = [b.id for b in tracked]
-    grid = cells[:, 1:].reshape(len(tracked), n_joints, 4)
-    grid[:, :, :3] = np.stack([b.xyz for b in tracked])  # type: ignore[misc]
-    grid[:, :, 3] = _LETTER[np.stack([b.state for b in tracked])]  # type: ignore[misc]
-    if any(lost):
-        rows = iter(cells.tolist())
-        values = [x for b, gone in zip(bodies, lost, strict=True)
-                  for x in ((b.id,) if gone else next(rows))]
-    else:
-        values = cells.ravel().tolist()
+    lost = tuple(b.xyz is None or b.state is None for b in frame.bodies)
+    values: list[object] = []
+    for body in frame.bodies:
+        values.append(body.id)
+        if body.xyz is not None and body.state is not None:
+            x, y, z = body.xyz.T.tolist()
+            values += chain.from_iterable(zip(x, y, z, [LETTERS[s] for s in body.state.tolist()],
+                                              strict=True))
     return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(values)).encode("ascii")
