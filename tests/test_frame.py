@@ -166,3 +166,40 @@ def test_fast_parser_answers_as_the_reference(seed: int, n: int,
         text = text[:at] + new + text[at + cut:]
     data = text.encode("utf-8")
     assert _outcome(frame.parse, data) == _outcome(frame.parse_reference, data)
+
+
+def _reference_text(f: frame.Frame) -> bytes:
+    """SKEL/1 written the plain way: "%.4f" for every coordinate."""
+    out = [" ".join([f"SKEL/1 seq={f.seq} t={f.t:.6f}", *(f"{k}={v}" for k, v in f.extra.items())])]
+    joints = topology.get(f.topology).joints
+    for b in f.bodies:
+        if b.xyz is None or b.state is None:
+            out.append(f"body {b.id} lost")
+            continue
+        out.append(f"body {b.id}")
+        out += [f"{j} {x:.4f} {y:.4f} {z:.4f} {frame.LETTERS[s]}"
+                for j, (x, y, z), s in zip(joints, b.xyz.tolist(), b.state.tolist(), strict=True)]
+    return ("\n".join(out) + "\n").encode()
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 6),
+       kind=st.sampled_from(["uniform", "halves", "zeros", "large"]))
+def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str) -> None:
+    """The fixed-point formatter gives "%.4f"'s text: at halves of 0.1 mm, at ±0 and tiny
+    negatives, and (by the fallback) beyond 1000 m."""
+    rng = np.random.default_rng(seed)
+    bodies = []
+    for i in range(n):
+        xyz = rng.uniform(-5, 5, (J, 3))
+        if kind == "halves":
+            xyz = np.round(xyz, 4) + rng.choice([5e-5, -5e-5, 0.0], (J, 3))
+        elif kind == "zeros":
+            xyz = rng.choice([0.0, -0.0, -1e-5, 4e-5, -4.9999e-5, 5e-5], (J, 3))
+        elif kind == "large":
+            xyz = xyz * rng.choice([1.0, 1e3, 1e6], (J, 3))
+        lost = rng.random() < 0.2
+        bodies.append(frame.Body(str(i)) if lost else
+                      frame.Body(str(i), xyz, rng.integers(0, 5, J).astype(np.int8)))
+    f = frame.Frame(seed, 0.25, tuple(bodies), {"src": "1"})
+    assert frame.serialize(f) == _reference_text(f)
