@@ -195,6 +195,7 @@ class Code:
     label: str
     path: Path  # what goes on PYTHONPATH
     accounts_by_default: bool  # does ``edge run`` make the daemon's account itself?
+    separate: bool = False  # ``edge run --separate`` (the code at 2464c1e always is)
 
 
 def checkout(ref: str, into: Path) -> Code:
@@ -233,14 +234,15 @@ def prepare(code: Code, work: Path, sensors: int) -> tuple[Path, dict[str, str]]
 
 
 def scenario(code: Code, backend: str, sensors: int, bodies: int, clients: int,
-             duration: float) -> dict[str, Any]:
+             duration: float, separate: bool = False) -> dict[str, Any]:
     port = free_port()
     work = Path(tempfile.mkdtemp(prefix="edge-bench-live-"))
     cfgfile, env = prepare(code, work, sensors)
     log = open(work / "log", "wb")  # noqa: SIM115 - closed below
     run = subprocess.Popen([sys.executable, "-m", "edge", "--config", str(cfgfile), "run",
                             "--backend", backend, "--host", "127.0.0.1", "--port", str(port),
-                            "--ws-port", "0"], stdout=log, stderr=log, env=env, cwd=work)
+                            "--ws-port", "0", *(["--separate"] if separate else [])],
+                           stdout=log, stderr=log, env=env, cwd=work)
     things: list[Any] = []
     try:
         if not supervise.wait_port("127.0.0.1", port, 30):
@@ -384,6 +386,7 @@ def main() -> None:
     args = ap.parse_args()
     backends = args.backend or ["amqtt", "mosquitto"]
     now = Code("now", ROOT, True)
+    now_separate = Code("now-sep", ROOT, True, separate=True)
     tmp = Path(tempfile.mkdtemp(prefix="edge-bench-code-"))
     base = checkout(args.base, tmp) if args.base else None
     headline = (1, 20)
@@ -396,9 +399,11 @@ def main() -> None:
             for sensors, clients in loads:
                 runs = args.repeat if (sensors, clients) == headline else 1
                 for _ in range(runs):
-                    if base is not None and (sensors, clients) == headline:
-                        r = scenario(base, backend, sensors, 6, clients, args.duration)
-                        print(row(base.label, backend, sensors, clients, r), flush=True)
+                    if (sensors, clients) == headline:
+                        for other in ([base] if base is not None else []) + [now_separate]:
+                            r = scenario(other, backend, sensors, 6, clients, args.duration,
+                                         other.separate)
+                            print(row(other.label, backend, sensors, clients, r), flush=True)
                     r = scenario(now, backend, sensors, 6, clients, args.duration)
                     results.setdefault((backend, sensors, clients), []).append(r)
                     print(row(now.label, backend, sensors, clients, r), flush=True)

@@ -91,7 +91,8 @@ def _advertise(cfg: config.Config) -> contextlib.AbstractContextManager[Any]:
     return discovery.advertise(cfg)
 
 
-async def _serve(cfg: config.Config, on_ready: Callable[[], object] | None) -> int:
+async def _serve(cfg: config.Config, on_ready: Callable[[], object] | None,
+                 on_stop: Callable[[], object] | None = None) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -112,6 +113,8 @@ async def _serve(cfg: config.Config, on_ready: Callable[[], object] | None) -> i
             stopped.cancel()
             code = 0 if stop.is_set() else b.exited.result()
             service.stopping()
+            if on_stop is not None:  # on a thread: the broker keeps serving while it runs
+                await loop.run_in_executor(None, on_stop)
             beat.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await beat
@@ -129,13 +132,15 @@ def _run(coro: Coroutine[Any, Any, T]) -> T:
         return runner.run(coro)
 
 
-def serve(cfg: config.Config, on_ready: Callable[[], object] | None = None) -> int:
+def serve(cfg: config.Config, on_ready: Callable[[], object] | None = None,
+          on_stop: Callable[[], object] | None = None) -> int:
     """``edge broker``: run until SIGTERM/SIGINT; the exit code (0 after a signal).
 
-    ``on_ready()`` is called once every listener accepts connections (systemd's READY=1).
+    ``on_ready()`` is called once every listener accepts connections (systemd's READY=1);
+    ``on_stop()``, on a worker thread, after the stop and before the listeners close.
     Raises EdgeError when the broker cannot start.
     """
-    return _run(_serve(cfg, on_ready))
+    return _run(_serve(cfg, on_ready, on_stop))
 
 
 __all__ = ["PLUGINS", "REPORT_TOPIC", "SYS_CLIENTS", "Framer", "MosquittoFiles", "Running",

@@ -70,14 +70,25 @@ def _appliance(ctx: click.Context, backend: str | None, host: str | None, port: 
 
 @cli.command()
 @listen_options
+@click.option("--separate", is_flag=True,
+              help="The broker and the daemon as two supervised child processes (as the "
+                   "appliance image's two services run them) instead of one process.")
 @click.pass_context
 def run(ctx: click.Context, backend: str | None, host: str | None, port: int | None,
-        ws_port: int | None, http_port: int | None) -> None:
-    """The appliance: the broker and the correction daemon, supervised."""
+        ws_port: int | None, http_port: int | None, separate: bool) -> None:
+    """The appliance: the broker and the correction daemon, in one process."""
     from edge import supervise
 
     setup_logging("edge-run")
     cfg, children = _appliance(ctx, backend, host, port, ws_port, http_port)
+    if not separate:
+        from edge import appliance
+
+        path = config.resolve_path(ctx.find_root().params.get("config_path"))
+        try:
+            sys.exit(appliance.run(cfg, path))
+        except EdgeError as exc:
+            raise click.ClickException(str(exc)) from None
     stop = threading.Event()
     supervise.install_signals(stop)
     local = children[1].argv[-3]

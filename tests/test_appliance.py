@@ -1,0 +1,118 @@
+"""``edge run``: the broker and the daemon in one process, with accounts on; ``--separate``
+keeps them as supervised child processes. A real sensor account publishes, an anonymous client
+reads the corrected stream, and SIGTERM stops everything."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import BACKENDS, PahoClient, free_port
+
+from edge import config, mqtt, sensor
+from edge.core import frame
+from edge.supervise import wait_port
+
+PASSWORD = "sensor-password-1"
+
+
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _start(tmp_path: Path, backend: str, *extra: str) -> tuple[subprocess.Popen[bytes], int,
+                                                                 dict[str, str], Path]:
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[broker]\nusers_file = "{tmp_path / "users"}"\n[http]\nenabled = false\n')
+    env = {**os.environ, "STATE_DIRECTORY": str(tmp_path / "state")}
+    env.pop("NOTIFY_SOCKET", None)
+    base = [sys.executable, "-m", "edge", "--config", str(cfg)]
+    subprocess.run([*base, "users", "add", "k1", "--role", "sensor", "--sensor", "k1",
+                    "--password", PASSWORD], env=env, check=True, capture_output=True)
+    port = free_port()
+    log = tmp_path / "log"
+    proc = subprocess.Popen([*base, "run", "--backend", backend, "--host", "127.0.0.1",
+                             "--port", str(port), "--ws-port", "0", *extra],
+                            stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
+    assert wait_port("127.0.0.1", port, 30), log.read_text()
+    return proc, port, env, log
+
+
+def _corrected_flow(port: int, log: Path) -> None:
+    """A sensor account's raw frames come back corrected to an anonymous reader."""
+    reader = PahoClient("127.0.0.1", port)
+    sensor_client = mqtt.client(config.Mqtt(host="127.0.0.1", port=port, username="k1",
+                                            password=PASSWORD), "test-sensor")
+    sensor_client.connect("127.0.0.1", port)
+    sensor_client.loop_start()
+    try:
+        reader.subscribe("skeleton/corrected/k1")
+        reader.subscribe("edge/status")
+        stand_in = sensor.StandIn(2)
+        got: list[frame.Frame] = []
+        online = False
+        deadline = time.monotonic() + 20
+        k = 0
+        while (len(got) < 30 or not online) and time.monotonic() < deadline:
+            sensor_client.publish("skeleton/raw/k1", frame.serialize(stand_in.frame_at(k / 30)))
+            k += 1
+            end = time.monotonic() + 1 / 30
+            while (left := end - time.monotonic()) > 0:
+                try:
+                    msg = reader.expect(left)
+                except queue.Empty:
+                    break
+                if msg.topic == "edge/status":
+                    online = online or json.loads(msg.payload).get("online") is True
+                else:
+                    got.append(frame.parse(msg.payload))
+        assert len(got) >= 30 and online, log.read_text()[-3000:]
+        assert all(len(f.bodies) == 2 for f in got[-10:])
+    finally:
+        reader.close()
+        sensor_client.loop_stop()
+        sensor_client.disconnect()
+
+
+def _stops(proc: subprocess.Popen[bytes], log: Path) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        code = proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        tail = log.read_text()[-2000:]
+        raise AssertionError(f"edge run did not stop on SIGTERM: {tail}") from None
+    assert code == 0, log.read_text()[-2000:]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_run_is_one_process_with_accounts(backend: str, tmp_path: Path) -> None:
+    proc, port, _, log = _start(tmp_path, backend)
+    try:
+        _corrected_flow(port, log)
+        kids = _children(proc.pid)
+        # the broker and the daemon are this process; Mosquitto is its only child
+        assert len(kids) == (1 if backend == "mosquitto" else 0), kids
+    finally:
+        if proc.poll() is None:
+            _stops(proc, log)
+
+
+def test_run_separate_supervises_two_children(tmp_path: Path) -> None:
+    proc, port, _, log = _start(tmp_path, "amqtt", "--separate")
+    try:
+        _corrected_flow(port, log)
+        assert len(_children(proc.pid)) == 2
+    finally:
+        if proc.poll() is None:
+            _stops(proc, log)
