@@ -92,7 +92,8 @@ def _advertise(cfg: config.Config) -> contextlib.AbstractContextManager[Any]:
 
 
 async def _serve(cfg: config.Config, on_ready: Callable[[], object] | None,
-                 on_stop: Callable[[], object] | None = None) -> int:
+                 on_stop: Callable[[], object] | None = None,
+                 on_running: Callable[[Running], object] | None = None) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -106,6 +107,8 @@ async def _serve(cfg: config.Config, on_ready: Callable[[], object] | None,
             beat = asyncio.create_task(service.heartbeat(alive=lambda: not b.exited.done()),
                                        name="edge-broker-heartbeat")
             beat.add_done_callback(_log_crash)
+            if on_running is not None:
+                on_running(b)
             if on_ready is not None:
                 on_ready()
             stopped: asyncio.Future[Any] = asyncio.ensure_future(stop.wait())
@@ -133,14 +136,16 @@ def _run(coro: Coroutine[Any, Any, T]) -> T:
 
 
 def serve(cfg: config.Config, on_ready: Callable[[], object] | None = None,
-          on_stop: Callable[[], object] | None = None) -> int:
+          on_stop: Callable[[], object] | None = None,
+          on_running: Callable[[Running], object] | None = None) -> int:
     """``edge broker``: run until SIGTERM/SIGINT; the exit code (0 after a signal).
 
     ``on_ready()`` is called once every listener accepts connections (systemd's READY=1);
-    ``on_stop()``, on a worker thread, after the stop and before the listeners close.
+    ``on_stop()``, on a worker thread, after the stop and before the listeners close;
+    ``on_running(b)``, on the loop, with the listening broker before ``on_ready``.
     Raises EdgeError when the broker cannot start.
     """
-    return _run(_serve(cfg, on_ready, on_stop))
+    return _run(_serve(cfg, on_ready, on_stop, on_running))
 
 
 __all__ = ["PLUGINS", "REPORT_TOPIC", "SYS_CLIENTS", "Framer", "MosquittoFiles", "Running",

@@ -19,7 +19,7 @@ import contextlib
 import json
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from functools import partial
 from typing import Any
 
@@ -107,6 +107,8 @@ class _GuardedBroker(_AmqttBroker):  # type: ignore[misc]
         self.breaches = limits.Breaches(log)
         self.started = time.monotonic()
         self.refused = 0
+        # sees every message the broker is about to deliver: edge run's in-process daemon
+        self.tap: Callable[[str, bytes | bytearray], None] | None = None
 
     @property
     def clients(self) -> int:
@@ -331,6 +333,22 @@ class _GuardedBroker(_AmqttBroker):  # type: ignore[misc]
         if any(s is session for s, _ in holders):
             await super()._publish_retained_messages_for_subscription(subscription, session)
 
+    async def _broadcast_message(self, session: Any, topic: str | None,
+                                 data: bytes | bytearray | None,
+                                 force_qos: int | None = None) -> None:
+        if self.tap is not None and topic is not None and data is not None:
+            self.tap(topic, data)
+        await super()._broadcast_message(session, topic, data, force_qos)
+
+    def deliver(self, topic: str, data: bytes, qos: int | None = None) -> None:
+        """Queue ``data`` for every subscriber of ``topic`` now, from this loop's thread: a
+        publish from inside the broker's process, with no MQTT connection (the tap does not
+        see it). ``qos`` forces the delivered QoS; None delivers at each subscription's."""
+        broadcast: dict[str, Any] = {"session": None, "topic": topic, "data": data}
+        if qos is not None:
+            broadcast["qos"] = qos
+        self._broadcast_queue.put_nowait(broadcast)  # amqtt 0.12's _broadcast_message, sync
+
     # edge/broker and $SYS/broker/clients/connected, retained
     async def _publish(self, topic: str, payload: bytes) -> None:
         await self.retain_message(None, topic, payload, 0)
@@ -414,7 +432,8 @@ async def _amqtt(b: config.Broker) -> AsyncIterator[Running]:
         task.add_done_callback(_log_crash)
     try:
         never: asyncio.Future[int] = asyncio.get_running_loop().create_future()
-        yield Running("amqtt", b.host, b.port, b.ws_port, never, b.tls_port, broker.breaches)
+        yield Running("amqtt", b.host, b.port, b.ws_port, never, b.tls_port, broker.breaches,
+                      broker)
     finally:
         for task in tasks:
             task.cancel()

@@ -53,6 +53,7 @@ class Running:
     exited: asyncio.Future[int]
     tls_port: int = 0
     breaches: limits.Breaches | None = None  # what the broker refused, by kind
+    embedded: Any = None  # the amqtt broker object itself (None for Mosquitto): edge.appliance
 
     @property
     def local_host(self) -> str:
