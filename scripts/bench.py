@@ -27,6 +27,7 @@ import types
 from collections.abc import Callable
 from io import BytesIO
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -86,12 +87,12 @@ def base_core(base: str, into: Path) -> types.SimpleNamespace:
     return types.SimpleNamespace(**mods)
 
 
-def per_frame(core: types.SimpleNamespace, n: int) -> dict[int, tuple[float, ...]]:
-    """µs per call of parse / push / tick / serialize with ``core``, for 1 and 6 bodies."""
+def workloads(core: types.SimpleNamespace) -> dict[int, tuple[Callable[[], object], ...]]:
+    """parse / push / tick / serialize with ``core``, for 1 and 6 bodies, as callables."""
     fr, topo = core.frame, core.topology.get()
     recs = list(importers.laban(ROOT / "tests/data/Ges01_wavehand.csv"))
     frames = [fr.parse(r.payload) for r in recs]
-    out: dict[int, tuple[float, ...]] = {}
+    out: dict[int, tuple[Callable[[], object], ...]] = {}
     for nb in (1, 6):
         seq = [fr.Frame(k, f.t, tuple(fr.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
                                       for i in range(nb))) for k, f in enumerate(frames)]
@@ -99,20 +100,39 @@ def per_frame(core: types.SimpleNamespace, n: int) -> dict[int, tuple[float, ...
         pipe = core.pipeline.SensorPipeline(config.Pipeline(), topo)
         state = {"k": 0, "t": 0.0}
 
-        def push(pipe: object = pipe, seq: list[object] = seq) -> None:
+        def push(pipe: Any = pipe, seq: list[Any] = seq, state: dict[str, float] = state
+                 ) -> None:
             k = state["k"] = state["k"] + 1
             state["t"] += 1 / 30
             f = seq[int(k) % len(seq)]
-            pipe.push(fr.Frame(int(k), state["t"], f.bodies), state["t"])  # type: ignore
+            pipe.push(fr.Frame(int(k), state["t"], f.bodies), state["t"])
 
         for _ in range(50):
             push()
         result = pipe.tick(state["t"])
         assert result is not None
-        out[nb] = (best(lambda p=payloads[5]: fr.parse(p), n), best(push, n),
-                   best(lambda pipe=pipe: pipe.tick(state["t"] + 0.01), n),
-                   best(lambda r=result: fr.serialize(r), n))
+        out[nb] = (lambda p=payloads[5]: fr.parse(p), push,
+                   lambda pipe=pipe, state=state: pipe.tick(state["t"] + 0.01),
+                   lambda r=result: fr.serialize(r))
     return out
+
+
+def side_by_side(then: dict[int, tuple[Callable[[], object], ...]],
+                 now: dict[int, tuple[Callable[[], object], ...]], n: int, repeats: int
+                 ) -> tuple[dict[int, list[float]], dict[int, list[float]]]:
+    """Best µs per call of each workload, the two codes' runs interleaved (one run of BASE's,
+    one of today's, ``repeats`` times) so that the machine's load hits both alike."""
+    t_then: dict[int, list[float]] = {nb: [] for nb in then}
+    t_now: dict[int, list[float]] = {nb: [] for nb in now}
+    for nb, fns in then.items():
+        for a, b in zip(fns, now[nb], strict=True):
+            ra, rb = [], []
+            for _ in range(repeats):
+                ra.append(best(a, n, 1))
+                rb.append(best(b, n, 1))
+            t_then[nb].append(min(ra))
+            t_now[nb].append(min(rb))
+    return t_then, t_now
 
 
 def recording(path: Path, bodies: int, seconds: float) -> int:
@@ -168,14 +188,18 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0,
                     help="length of the 6-person recording for the whole-process run")
     ap.add_argument("--repeats", type=int, default=3, help="whole-process runs of each")
+    ap.add_argument("--repeats-per-frame", type=int, default=7,
+                    help="interleaved runs of each per-frame measurement")
     args = ap.parse_args()
     topo = topology.get()
     with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
-        then = per_frame(base_core(BASE, Path(tmp)), args.n)
-        now = per_frame(types.SimpleNamespace(frame=frame, topology=topology,
-                                              pipeline=pipeline), args.n)
+        then, now = side_by_side(
+            workloads(base_core(BASE, Path(tmp))),
+            workloads(types.SimpleNamespace(frame=frame, topology=topology, pipeline=pipeline)),
+            args.n, args.repeats_per_frame)
         cols = ("parse", "push", "tick", "serialize")
-        print(f"µs per frame, best of 5 × {args.n} calls: {BASE} → now (speed-up)")
+        print(f"µs per frame, best of {args.repeats_per_frame} × {args.n} calls, interleaved: "
+              f"{BASE} → now (speed-up)", flush=True)
         print(f"{'bodies':>6} " + " ".join(f"{c:>22}" for c in cols))
         for nb in (1, 6):
             cells = [f"{a:7.1f} → {b:6.1f} ({a / b:4.1f}×)" for a, b in
@@ -186,7 +210,7 @@ def main() -> None:
         frame_then, frame_now = (sum(then[6]) + sum(then[6][2:])) / 6, (
             sum(now[6]) + sum(now[6][2:])) / 6
         print(f"per raw body-frame, 6 bodies (parse + push + 2 × (tick + serialize)) / 6: "
-              f"{frame_then:.1f} → {frame_now:.1f} µs")
+              f"{frame_then:.1f} → {frame_now:.1f} µs", flush=True)
 
         print(f"\nedge clean as a whole process, 6 people × {args.seconds:g} s at 30 Hz in, "
               f"60 Hz out: CPU µs per raw body-frame, start-up subtracted "
@@ -194,7 +218,7 @@ def main() -> None:
         res = whole_process(Path(tmp), args.seconds, args.repeats)
         paper = res["paper (numpy)"][0]
         for name, (lo, hi) in res.items():
-            print(f"  {name:<24} {lo:7.1f}–{hi:<7.1f} paper/this {paper / lo:4.1f}×")
+            print(f"  {name:<24} {lo:7.1f}–{hi:<7.1f} paper/this {paper / lo:4.1f}×", flush=True)
 
     # the same filter: one bank over 25 joints against 25 per-joint filter objects
     rng = np.random.default_rng(0)
