@@ -186,8 +186,8 @@ def _reference_text(f: frame.Frame) -> bytes:
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 6),
        kind=st.sampled_from(["uniform", "halves", "zeros", "large"]))
 def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str) -> None:
-    """The fixed-point formatter gives "%.4f"'s text: at halves of 0.1 mm, at ±0 and tiny
-    negatives, and (by the fallback) beyond 1000 m."""
+    """The one-call serializer gives the plain per-line "%.4f" text: at halves of 0.1 mm, at
+    ±0 and tiny negatives, far away, with lost bodies among tracked ones."""
     rng = np.random.default_rng(seed)
     bodies = []
     for i in range(n):

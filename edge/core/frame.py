@@ -302,60 +302,28 @@ def _parse_lines(text: str, max_bodies: int) -> Frame:
     return Frame(seq, t, tuple(bodies), extra)
 
 
-# Formatting integers is about 3× faster than "%.4f": a coordinate goes out as its signed
-# integer part (a table of strings, "-0" included) and its four decimals as "%04d", computed in
-# one vectorised step for the whole frame. The result is the same text as "%.4f" whenever
-# x·10⁴ is not within 10⁻⁶ of a half (where its rounding could differ from the exact decimal
-# rounding "%.4f" does) and |x| < 1000 m; a frame with any other value uses "%.4f" throughout.
-_INT_PART = np.array([("-%d" if k % 2 else "%d") % (k // 2) for k in range(2000)], dtype=object)
-
-
 @lru_cache(maxsize=256)
-def _frame_format(name: str, lost: tuple[bool, ...], number: str = "%s.%04d") -> str:
+def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
     """The %-format of a frame's bodies: ``lost`` says which are lost, in order."""
-    joints = "".join(f"\n{j} {number} {number} {number} %s" for j in topology.get(name).joints)
+    joints = "".join(f"\n{j} %.4f %.4f %.4f %s" for j in topology.get(name).joints)
     return "".join("\nbody %s lost" if gone else "\nbody %s" + joints for gone in lost) + "\n"
-
-
-def _fixed_point(xyz: Xyz) -> tuple[list[list[list[str]]], list[list[list[int]]]] | None:
-    """``(T,J,3)`` metres as (integer-part strings, four-decimal ints), each axis-major
-    ``[axis][body][joint]``; None when "%.4f" must format them (see above)."""
-    t = xyz * 1e4
-    m = np.rint(t)
-    a = np.abs(m)
-    if not (a < 1e7).all() or (np.abs(np.abs(t - m) - 0.5) < 1e-6).any():
-        return None
-    whole, frac = np.divmod(a.astype(np.int64), 10000)
-    heads = _INT_PART[2 * whole + np.signbit(xyz)]
-    return heads.transpose(2, 0, 1).tolist(), frac.transpose(2, 0, 1).tolist()
 
 
 def serialize(frame: Frame) -> bytes:
     """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips.
 
     One format call for the whole frame; its cells (body id, then x y z state per joint) are
-    laid out by C-level zips of each body's columns, the coordinates converted for the whole
-    frame at once (``_fixed_point``): the text is what "%.4f" would write.
+    laid out by C-level zips of each body's columns. (Formatting the coordinates as integer
+    parts and ``%04d`` decimals, or laying the cells out in an object array, measured slower.)
     """
     head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
     head.extend(f"{k}={v}" for k, v in frame.extra.items())
     lost = tuple(b.xyz is None or b.state is None for b in frame.bodies)
-    tracked = [b for b, gone in zip(frame.bodies, lost, strict=True) if not gone]
-    fixed = _fixed_point(np.stack([b.xyz for b in tracked])) if tracked else None  # type: ignore[misc]
     values: list[object] = []
-    k = 0
-    for body, gone in zip(frame.bodies, lost, strict=True):
+    for body in frame.bodies:
         values.append(body.id)
-        if gone or body.xyz is None or body.state is None:
-            continue
-        letters = [LETTERS[s] for s in body.state.tolist()]
-        if fixed is not None:
-            (hx, hy, hz), (fx, fy, fz) = (h[k] for h in fixed[0]), (f[k] for f in fixed[1])
-            values += chain.from_iterable(zip(hx, fx, hy, fy, hz, fz, letters, strict=True))
-        else:
+        if body.xyz is not None and body.state is not None:
             x, y, z = body.xyz.T.tolist()
-            values += chain.from_iterable(zip(x, y, z, letters, strict=True))
-        k += 1
-    fmt = _frame_format(frame.topology, lost) if fixed is not None else _frame_format(
-        frame.topology, lost, "%.4f")
-    return (" ".join(head) + fmt % tuple(values)).encode("ascii")
+            values += chain.from_iterable(zip(x, y, z, [LETTERS[s] for s in body.state.tolist()],
+                                              strict=True))
+    return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(values)).encode("ascii")
