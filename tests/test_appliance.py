@@ -95,11 +95,37 @@ def _stops(proc: subprocess.Popen[bytes], log: Path) -> None:
     assert code == 0, log.read_text()[-2000:]
 
 
+def _tune(port: int, tmp_path: Path, log: Path) -> None:
+    """``edge tune`` reaches the daemon (as the admin) and is answered."""
+    user, password = (tmp_path / "state" / "credentials" / "admin").read_text().strip().split(
+        ":", 1)
+    admin = mqtt.client(config.Mqtt(host="127.0.0.1", port=port, username=user,
+                                    password=password), "test-admin")
+    got: queue.Queue[bytes] = queue.Queue()
+    admin.on_message = lambda _c, _u, msg: got.put(bytes(msg.payload))
+    admin.connect("127.0.0.1", port)
+    admin.loop_start()
+    try:
+        admin.subscribe("edge/control/reply/t1", 0)
+        time.sleep(0.3)
+        admin.publish("edge/control", json.dumps({"id": "t1", "cmd": "tune",
+                                                  "set": {"rate": 50}, "persist": False,
+                                                  "reply_to": "edge/control/reply/t1"}), qos=1)
+        answer = json.loads(got.get(timeout=10))
+        assert answer["status"] == "ok" and answer["data"]["rate"] == 50, answer
+    except queue.Empty:
+        raise AssertionError(f"no reply to tune: {log.read_text()[-2000:]}") from None
+    finally:
+        admin.loop_stop()
+        admin.disconnect()
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_run_is_one_process_with_accounts(backend: str, tmp_path: Path) -> None:
     proc, port, _, log = _start(tmp_path, backend)
     try:
         _corrected_flow(port, log)
+        _tune(port, tmp_path, log)
         kids = _children(proc.pid)
         # the broker and the daemon are this process; Mosquitto is its only child
         assert len(kids) == (1 if backend == "mosquitto" else 0), kids
