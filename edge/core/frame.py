@@ -204,10 +204,10 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
         if len(cells) != 6 * n + 1 or cells[5::6].count("\n") != n:
             raise _UnplainError
         del cells[-1]  # the "" after the last newline
-        joints = [index[name] for name in cells[0::6]]
+        joints = list(map(index.__getitem__, cells[0::6]))  # KeyError: an unknown joint
         if len(set(joints)) != len(joints):
             raise _UnplainError
-        codes += [STATE_OF[c] for c in cells[4::6]]
+        codes += map(STATE_OF.__getitem__, cells[4::6])
         xs += cells[1::6]
         ys += cells[2::6]
         zs += cells[3::6]
