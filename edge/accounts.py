@@ -13,8 +13,9 @@ so the parent of ``edge run`` and its broker child may both call it:
   ``edge users`` never shows it. ``accounts(b)`` hands the broker these internal accounts beside
   the users file's; ``daemon_config(cfg)`` hands the daemon its login.
 
-``credentials/`` is in the state directory (``$STATE_DIRECTORY`` under systemd, ``/var/lib/edge``
-as root, else ``$XDG_STATE_HOME/edge`` or ``~/.local/state/edge``), mode 0750, each file 0640:
+``credentials/`` is in the state directory (``$STATE_DIRECTORY`` under systemd, else
+``$XDG_STATE_HOME/edge`` when that is set, ``/var/lib/edge`` as root, ``~/.local/state/edge``
+otherwise), mode 0750, each file 0640:
 as root its group is the service group ``edge`` when that exists, so only root and the service
 group can read a password. Each file is one line ``name:password``.
 
@@ -64,10 +65,12 @@ def state_dir() -> Path:
     runtime = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
     if runtime:
         return Path(runtime)
+    xdg = os.environ.get("XDG_STATE_HOME", "")
+    if xdg:
+        return Path(xdg) / "edge"
     if os.geteuid() == 0:
         return SYSTEM_STATE
-    xdg = os.environ.get("XDG_STATE_HOME", "")
-    return (Path(xdg) if xdg else Path.home() / ".local" / "state") / "edge"
+    return Path.home() / ".local" / "state" / "edge"
 
 
 def _state_dirs() -> list[Path]:
@@ -286,7 +289,7 @@ def find_login(name: str) -> tuple[str, str] | None:
     return None
 
 
-def _with_login(cfg: config.Config, login: tuple[str, str]) -> config.Config:
+def with_login(cfg: config.Config, login: tuple[str, str]) -> config.Config:
     return replace(cfg, mqtt=replace(cfg.mqtt, username=login[0], password=login[1]))
 
 
@@ -296,21 +299,31 @@ def daemon_config(cfg: config.Config) -> config.Config:
         return cfg
     login = find_login(DAEMON)
     if login is None:
-        log.error("no credentials for edge's daemon account in %s: start the broker once "
+        log.warning("no credentials for edge's daemon account in %s: start the broker once "
                   "(edge broker or edge run makes them), or set mqtt.username and "
                   "mqtt.password; connecting anonymously (read only)",
                   " or ".join(str(d / "credentials") for d in _state_dirs()))
         return cfg
-    return _with_login(cfg, login)
+    return with_login(cfg, login)
 
 
 def admin_config(cfg: config.Config) -> config.Config:
     """``cfg`` with the local admin login for a client command run on the box itself, unless
-    a user was given or the broker is elsewhere; unchanged when it cannot be read."""
-    if cfg.mqtt.username or not is_local(cfg.mqtt.host):
+    a user was given or the broker is elsewhere; unchanged when it cannot be read, or when the
+    users file in force (``cfg.broker``) does not hold that password any more (a site changed
+    it): then the command goes on anonymously rather than be refused."""
+    if cfg.mqtt.username or cfg.broker.open or not is_local(cfg.mqtt.host):
         return cfg
     login = find_login(ADMIN)
-    return cfg if login is None else _with_login(cfg, login)
+    if login is None:
+        return cfg
+    try:
+        account = users.load(users_path(cfg.broker)).get(login[0])
+    except (OSError, ConfigError):
+        return cfg
+    if account is None or not users.verify(login[1], account.hash):
+        return cfg
+    return with_login(cfg, login)
 
 
 def missing_admin(cfg: config.Config) -> str:

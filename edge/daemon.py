@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import FORMAT, __version__, config, mqtt, service
+from edge import FORMAT, __version__, accounts, config, mqtt, service
 from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
@@ -171,16 +171,18 @@ class Daemon:
 
     def _push(self, name: str, sensor: Sensor, fr: frame.Frame, now: float) -> None:
         verdict = sensor.gate.check(fr, now)  # edge.core.sanity: no poison frame gets in
-        if verdict.reason:
-            self.drops.add(verdict.reason, name, verdict.detail, now)
-            return
         try:
             if verdict.reset:  # the sensor's clock changed: its filters start again
                 log.info("sensor %s: new clock; its filters start again", name,
                          extra={"sensor": name})
-                sensor.pipe = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
-            if verdict.restart:  # a body is elsewhere now: its filters start again
+                fresh = SensorPipeline(self.cfg.pipeline, sensor.pipe.topo)
+                fresh.out_seq = sensor.pipe.out_seq  # its clients see one stream go on
+                sensor.pipe = fresh
+            if verdict.restart:  # a body is elsewhere for good: its filters start again
                 sensor.pipe.push(sanity.restart_frame(fr, verdict.restart), now)
+            if verdict.reason:
+                self.drops.add(verdict.reason, name, verdict.detail, now)
+                return
             reason = sensor.pipe.push(fr, now)
         except Exception as exc:  # a pipeline bug must not take the daemon (and its stream) down
             log.exception("pipeline error on a frame from %s", name, extra={"sensor": name})
@@ -345,7 +347,20 @@ class Daemon:
                 self.latency.append(now - s.unsent)
                 s.unsent = None
 
+    def _own_login(self) -> None:
+        """edge's own daemon account when no user is set and the broker is on this machine:
+        its first start makes it, and may come after this daemon's (edge.accounts)."""
+        m = self.cfg.mqtt
+        if m.username or self.cfg.broker.open or not accounts.is_local(m.host):
+            return
+        login = accounts.find_login(accounts.DAEMON)
+        if login is not None:
+            self.cfg = accounts.with_login(self.cfg, login)
+            self.client.username_pw_set(*login)
+            log.info("logged in as edge's own daemon account")
+
     def _connect(self) -> None:
+        self._own_login()
         m = self.cfg.mqtt
         try:
             self.client.connect(m.host, m.port, keepalive=m.keepalive)

@@ -17,6 +17,7 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -24,6 +25,7 @@ from click.testing import CliRunner
 from conftest import (
     BACKENDS,
     CONNACK_OK,
+    TESTER_LOGIN,
     BrokerProcess,
     PahoClient,
     connect_packet,
@@ -41,6 +43,7 @@ from edge.errors import ConfigError, EdgeError
 Factory = Callable[..., BrokerProcess]
 Clients = Callable[..., PahoClient]
 MOSQUITTO_CLIENTS = shutil.which("mosquitto_pub") and shutil.which("mosquitto_sub")
+LOGIN = ["-u", TESTER_LOGIN[0], "-P", TESTER_LOGIN[1]]  # mosquitto_pub/_sub as the tester
 ESTABLISHED = "01"
 
 
@@ -52,7 +55,7 @@ def raw_client(b: BrokerProcess, *, keepalive: int = 60, subscribe: str | None =
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)  # before connect: the window
     sock.settimeout(5.0)
     sock.connect((b.host, b.port))
-    sock.sendall(connect_packet(f"raw-{sock.getsockname()[1]}", keepalive))
+    sock.sendall(connect_packet(f"raw-{sock.getsockname()[1]}", keepalive, TESTER_LOGIN))
     assert sock.recv(4) == CONNACK_OK
     if subscribe:
         sock.sendall(subscribe_packet(subscribe))
@@ -98,10 +101,10 @@ def test_relay_paho_and_mosquitto_clients(broker: BrokerProcess, mqtt_client: Cl
     if not MOSQUITTO_CLIENTS:
         pytest.skip("mosquitto-clients not installed")
     subprocess.run(["mosquitto_pub", "-h", broker.host, "-p", str(broker.port), "-t", topic,
-                    "-m", "from mosquitto_pub"], check=True, timeout=10)
+                    "-m", "from mosquitto_pub", *LOGIN], check=True, timeout=10)
     assert sub.expect().payload == b"from mosquitto_pub"
     with subprocess.Popen(["mosquitto_sub", "-h", broker.host, "-p", str(broker.port), "-t", topic,
-                           "-C", "1", "-W", "5"], stdout=subprocess.PIPE) as ms:
+                           "-C", "1", "-W", "5", *LOGIN], stdout=subprocess.PIPE) as ms:
         deadline = time.monotonic() + 5
         while ms.poll() is None and time.monotonic() < deadline:  # until its SUBACK
             pub.publish(topic, b"to mosquitto_sub")
@@ -298,7 +301,7 @@ def test_restart_on_same_ports(broker: BrokerProcess, mqtt_client: Clients, topi
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_running_in_process(backend: str) -> None:
+def test_running_in_process(backend: str, tmp_path: Path) -> None:
     """``async with broker.running(cfg, http=True)`` listens on entry (MQTT, WebSockets and the
     viewer's HTTP) and frees every port on exit."""
     if backend == "mosquitto" and shutil.which("mosquitto") is None:
@@ -306,7 +309,8 @@ def test_running_in_process(backend: str) -> None:
     port, ws_port, http_port = free_port(), free_port(), free_port()
     cfg = config.with_overrides(config.Config(), {
         "broker.backend": backend, "broker.host": "127.0.0.1", "broker.port": port,
-        "broker.ws_port": ws_port, "http.host": "127.0.0.1", "http.port": http_port})
+        "broker.ws_port": ws_port, "http.host": "127.0.0.1", "http.port": http_port,
+        "broker.users_file": str(tmp_path / "users")})
 
     def get_config_json() -> Any:
         with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/config.json", timeout=5) as r:
@@ -328,7 +332,7 @@ def test_running_in_process(backend: str) -> None:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_port_in_use_is_an_error(backend: str) -> None:
+def test_port_in_use_is_an_error(backend: str, tmp_path: Path) -> None:
     """A port someone else listens on is an EdgeError (and Mosquitto is not taken as ready
     because that other listener answers)."""
     if backend == "mosquitto" and shutil.which("mosquitto") is None:
@@ -338,7 +342,8 @@ def test_port_in_use_is_an_error(backend: str) -> None:
         taken.listen()
         cfg = config.with_overrides(config.Config(), {
             "broker.backend": backend, "broker.host": "127.0.0.1",
-            "broker.port": taken.getsockname()[1], "broker.ws_port": 0})
+            "broker.port": taken.getsockname()[1], "broker.ws_port": 0,
+            "broker.users_file": str(tmp_path / "users")})
 
         async def main() -> None:
             async with broker.running(cfg):

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, BrokerProcess
+from conftest import BACKENDS, PASSWORD, BrokerProcess
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
@@ -269,6 +269,9 @@ def test_corpus_holds_the_property() -> None:
     spec.loader.exec_module(module)
     for p in sorted(CORPUS.iterdir()):
         module.check(p.read_bytes())
+        module.check_stream(p.read_bytes())  # between real frames: never a silenced sensor
+    poison = [p.name for p in CORPUS.glob("poison_*")]
+    assert len(poison) >= 6, poison  # issue 13: time, place and teleport cases are kept
 
 
 @pytest.mark.skipif(importlib.util.find_spec("atheris") is None,
@@ -299,7 +302,7 @@ def test_abuse_leaves_both_serving_nothing_malformed(
         things.append(watch := Watch(b.port, ("skeleton/corrected/k1", "edge/status")))
         things.append(Sensor(b.port))
         watch.wait(20)
-        target = abuse.Target(b.host, b.port, b.pid)
+        target = abuse.Target(b.host, b.port, b.pid, sensor=("k1", PASSWORD))  # a broken camera
         lines: list[str] = []
         rss0 = _rss_mb(b)
         assert abuse.run(target, rounds=2, scale=0.3, out=lines.append), "\n".join(lines)
