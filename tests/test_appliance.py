@@ -142,3 +142,25 @@ def test_run_separate_supervises_two_children(tmp_path: Path) -> None:
     finally:
         if proc.poll() is None:
             _stops(proc, log)
+
+
+def test_daemon_thread_restarts_after_a_failure(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A daemon that fails is started again (after its backoff); one that returns is done."""
+    from edge import appliance, daemon
+
+    calls: list[float] = []
+
+    def run(self: daemon.Daemon) -> int:
+        calls.append(time.monotonic())
+        if len(calls) == 1:
+            raise RuntimeError("injected fault")
+        return 0
+
+    monkeypatch.setattr(daemon.Daemon, "run", run)
+    worker = appliance.DaemonThread(config.Config(), None)
+    worker.start()
+    assert worker.thread is not None
+    worker.thread.join(10)
+    assert not worker.thread.is_alive()
+    assert len(calls) == 2 and calls[1] - calls[0] >= 0.5  # Backoff(0.5, 5.0)
+    worker.shutdown()
