@@ -1,12 +1,19 @@
-"""``edge run`` and ``edge demo``: the broker and the daemon as child processes, kept alive.
+"""``edge run --separate`` and ``edge demo``: the broker and the daemon as child processes,
+kept alive.
 
 Each part runs as its own process (``python -m edge broker`` / ``python -m edge correct``), as
 systemd runs them on the appliance, so one can be killed or restarted without the other. A child
 that exits unexpectedly is restarted after a capped, jittered delay; SIGINT/SIGTERM stop all.
+
+This module needs nothing but the standard library (and ``edge.wire``, ``edge.retry``): ``edge
+run --separate`` makes its accounts and children's command lines, then replaces itself with
+``python -m edge.supervise SPEC`` (``exec_supervisor``), so the process that stays for hours
+holds no click, numpy, paho or amqtt.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -17,7 +24,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from edge import mqtt, wire
+from edge import wire
+from edge.retry import Backoff
 
 log = logging.getLogger("edge.run")
 
@@ -29,7 +37,7 @@ class Child:
     name: str
     argv: list[str]
     proc: subprocess.Popen[bytes] | None = None
-    backoff: mqtt.Backoff = field(default_factory=lambda: mqtt.Backoff(0.5, 5.0))
+    backoff: Backoff = field(default_factory=lambda: Backoff(0.5, 5.0))
     restart_at: float = 0.0
 
     def start(self) -> None:
@@ -127,3 +135,29 @@ def install_signals(stop: threading.Event) -> None:
         signal.signal(sig, lambda *_: stop.set())
 
 
+
+
+def exec_supervisor(children: list[Child], probe: tuple[str, int]) -> None:
+    """Become ``python -m edge.supervise SPEC`` (same pid): supervise ``children``."""
+    spec = {"children": [{"name": c.name, "argv": c.argv} for c in children],
+            "probe": list(probe)}
+    logging.shutdown()  # flush what the CLI logged
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, [sys.executable, "-m", "edge.supervise", json.dumps(spec)])
+
+
+def main(argv: list[str]) -> int:
+    """``python -m edge.supervise SPEC``: the JSON of ``exec_supervisor``."""
+    spec = json.loads(argv[1])
+    logging.basicConfig(level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    children = [Child(str(c["name"]), [str(a) for a in c["argv"]]) for c in spec["children"]]
+    stop = threading.Event()
+    install_signals(stop)
+    host, port = spec["probe"]
+    return supervise(children, stop, (str(host), int(port)))
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -5,10 +5,13 @@ side is ``edge.broker.guard.Framer``."""
 
 from __future__ import annotations
 
-import asyncio
 import struct
+from typing import TYPE_CHECKING
 
 from edge.errors import EdgeError
+
+if TYPE_CHECKING:  # the supervisor imports this module and nothing of asyncio
+    import asyncio
 
 
 def varint(n: int) -> bytes:

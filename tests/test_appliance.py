@@ -139,6 +139,9 @@ def test_run_separate_supervises_two_children(tmp_path: Path) -> None:
     try:
         _corrected_flow(port, log)
         assert len(_children(proc.pid)) == 2
+        # the process that stays is the lean supervisor: no click, numpy, paho or amqtt
+        assert b"edge.supervise" in Path(f"/proc/{proc.pid}/cmdline").read_bytes()
+        assert "numpy" not in Path(f"/proc/{proc.pid}/maps").read_text()
     finally:
         if proc.poll() is None:
             _stops(proc, log)

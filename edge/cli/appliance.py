@@ -89,10 +89,7 @@ def run(ctx: click.Context, backend: str | None, host: str | None, port: int | N
             sys.exit(appliance.run(cfg, path))
         except EdgeError as exc:
             raise click.ClickException(str(exc)) from None
-    stop = threading.Event()
-    supervise.install_signals(stop)
-    local = children[1].argv[-3]
-    sys.exit(supervise.supervise(children, stop, (local, cfg.broker.port)))
+    supervise.exec_supervisor(children, (children[1].argv[-3], cfg.broker.port))
 
 
 @cli.command()
