@@ -98,6 +98,8 @@ def role(pid: int) -> str:
         return "?"
     if any(a.endswith(b"mosquitto") for a in argv[:1]):
         return "mosquitto"
+    if b"edge.supervise" in argv:  # edge run --separate, after it replaced itself
+        return "run"
     for name, word in (("broker", b"broker"), ("daemon", b"correct"), ("run", b"run")):
         if word in argv:
             return name
