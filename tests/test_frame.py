@@ -118,3 +118,88 @@ def test_oversize_and_non_ascii() -> None:
     with pytest.raises(FrameError) as info:
         frame.parse("SKEL/1 seq=1 t=0 name=é\n".encode())
     assert info.value.reason == "encoding"
+
+
+# ---- the one-pass parser against the line-by-line reference -------------------------------
+
+def _outcome(parse: object, data: bytes) -> object:
+    try:
+        f = parse(data)  # type: ignore[operator]
+    except FrameError as exc:
+        return ("error", str(exc), exc.reason)
+    return (f.seq, f.t, f.extra, [(b.id, None if b.xyz is None else b.xyz.tolist(),
+                                   None if b.state is None else b.state.tolist())
+                                  for b in f.bodies])
+
+
+def test_fast_path_takes_well_formed_frames() -> None:
+    """What the daemon and the serializer send is parsed in one pass, not by the fallback."""
+    rng = np.random.default_rng(3)
+    f = frame.Frame(5, 1.5, (_body("a", rng), frame.Body("b"), _body("c", rng)), {"src": "4"})
+    text = frame.serialize(f).decode()
+    fast = frame._parse_fast(text, 6)
+    assert fast is not None
+    assert _outcome(lambda _d: fast, b"") == _outcome(frame.parse_reference, text.encode())
+    partial = "SKEL/1 seq=1 t=0\nbody 9\nHead 0 1 2 T\nSpineBase 3 4 5 1\nbody 8 lost\n"
+    assert frame._parse_fast(partial, 6) is not None  # joints missing and out of order too
+
+
+MUTATIONS = ["", " ", "  ", "\n", "\n\n", "\r\n", "\t", "x", "nan", "inf", "1e999", "1_0", "-",
+             ".", "body", "body 1", "lost", "Head", "T", "Q", "0x10", "١", "é", "\x00", "\x1c"]
+
+
+@settings(max_examples=400, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 7),
+       edits=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 6),
+                                st.sampled_from(MUTATIONS)), max_size=3))
+def test_fast_parser_answers_as_the_reference(seed: int, n: int,
+                                              edits: list[tuple[int, int, str]]) -> None:
+    """Well-formed frames with a few bytes replaced: the same frame, or the same error."""
+    rng = np.random.default_rng(seed)
+    bodies = tuple(frame.Body(str(i)) if rng.random() < 0.2 else _body(str(i), rng)
+                   for i in range(n))
+    text = frame.serialize(frame.Frame(seed, 0.5, bodies[:6])).decode()
+    if n == 7:  # one body too many, by hand
+        text += "body 99\nHead 0 0 1 T\n"
+    for where, cut, new in edits:
+        at = where % (len(text) + 1)
+        text = text[:at] + new + text[at + cut:]
+    data = text.encode("utf-8")
+    assert _outcome(frame.parse, data) == _outcome(frame.parse_reference, data)
+
+
+def _reference_text(f: frame.Frame) -> bytes:
+    """SKEL/1 written the plain way: "%.4f" for every coordinate."""
+    out = [" ".join([f"SKEL/1 seq={f.seq} t={f.t:.6f}", *(f"{k}={v}" for k, v in f.extra.items())])]
+    joints = topology.get(f.topology).joints
+    for b in f.bodies:
+        if b.xyz is None or b.state is None:
+            out.append(f"body {b.id} lost")
+            continue
+        out.append(f"body {b.id}")
+        out += [f"{j} {x:.4f} {y:.4f} {z:.4f} {frame.LETTERS[s]}"
+                for j, (x, y, z), s in zip(joints, b.xyz.tolist(), b.state.tolist(), strict=True)]
+    return ("\n".join(out) + "\n").encode()
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 6),
+       kind=st.sampled_from(["uniform", "halves", "zeros", "large"]))
+def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str) -> None:
+    """The one-call serializer gives the plain per-line "%.4f" text: at halves of 0.1 mm, at
+    ±0 and tiny negatives, far away, with lost bodies among tracked ones."""
+    rng = np.random.default_rng(seed)
+    bodies = []
+    for i in range(n):
+        xyz = rng.uniform(-5, 5, (J, 3))
+        if kind == "halves":
+            xyz = np.round(xyz, 4) + rng.choice([5e-5, -5e-5, 0.0], (J, 3))
+        elif kind == "zeros":
+            xyz = rng.choice([0.0, -0.0, -1e-5, 4e-5, -4.9999e-5, 5e-5], (J, 3))
+        elif kind == "large":
+            xyz = xyz * rng.choice([1.0, 1e3, 1e6], (J, 3))
+        lost = rng.random() < 0.2
+        bodies.append(frame.Body(str(i)) if lost else
+                      frame.Body(str(i), xyz, rng.integers(0, 5, J).astype(np.int8)))
+    f = frame.Frame(seed, 0.25, tuple(bodies), {"src": "1"})
+    assert frame.serialize(f) == _reference_text(f)

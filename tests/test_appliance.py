@@ -1,0 +1,169 @@
+"""``edge run``: the broker and the daemon in one process, with accounts on; ``--separate``
+keeps them as supervised child processes. A real sensor account publishes, an anonymous client
+reads the corrected stream, and SIGTERM stops everything."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import BACKENDS, PahoClient, free_port
+
+from edge import config, mqtt, sensor
+from edge.core import frame
+from edge.supervise import wait_port
+
+PASSWORD = "sensor-password-1"
+
+
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def _start(tmp_path: Path, backend: str, *extra: str) -> tuple[subprocess.Popen[bytes], int,
+                                                                 dict[str, str], Path]:
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[broker]\nusers_file = "{tmp_path / "users"}"\n[http]\nenabled = false\n')
+    env = {**os.environ, "STATE_DIRECTORY": str(tmp_path / "state")}
+    env.pop("NOTIFY_SOCKET", None)
+    base = [sys.executable, "-m", "edge", "--config", str(cfg)]
+    subprocess.run([*base, "users", "add", "k1", "--role", "sensor", "--sensor", "k1",
+                    "--password", PASSWORD], env=env, check=True, capture_output=True)
+    port = free_port()
+    log = tmp_path / "log"
+    proc = subprocess.Popen([*base, "run", "--backend", backend, "--host", "127.0.0.1",
+                             "--port", str(port), "--ws-port", "0", *extra],
+                            stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env)
+    assert wait_port("127.0.0.1", port, 30), log.read_text()
+    return proc, port, env, log
+
+
+def _corrected_flow(port: int, log: Path) -> None:
+    """A sensor account's raw frames come back corrected to an anonymous reader."""
+    reader = PahoClient("127.0.0.1", port)
+    sensor_client = mqtt.client(config.Mqtt(host="127.0.0.1", port=port, username="k1",
+                                            password=PASSWORD), "test-sensor")
+    sensor_client.connect("127.0.0.1", port)
+    sensor_client.loop_start()
+    try:
+        reader.subscribe("skeleton/corrected/k1")
+        reader.subscribe("edge/status")
+        stand_in = sensor.StandIn(2)
+        got: list[frame.Frame] = []
+        online = False
+        deadline = time.monotonic() + 20
+        k = 0
+        while (len(got) < 30 or not online) and time.monotonic() < deadline:
+            sensor_client.publish("skeleton/raw/k1", frame.serialize(stand_in.frame_at(k / 30)))
+            k += 1
+            end = time.monotonic() + 1 / 30
+            while (left := end - time.monotonic()) > 0:
+                try:
+                    msg = reader.expect(left)
+                except queue.Empty:
+                    break
+                if msg.topic == "edge/status":
+                    online = online or json.loads(msg.payload).get("online") is True
+                else:
+                    got.append(frame.parse(msg.payload))
+        assert len(got) >= 30 and online, log.read_text()[-3000:]
+        assert all(len(f.bodies) == 2 for f in got[-10:])
+    finally:
+        reader.close()
+        sensor_client.loop_stop()
+        sensor_client.disconnect()
+
+
+def _stops(proc: subprocess.Popen[bytes], log: Path) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        code = proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        tail = log.read_text()[-2000:]
+        raise AssertionError(f"edge run did not stop on SIGTERM: {tail}") from None
+    assert code == 0, log.read_text()[-2000:]
+
+
+def _tune(port: int, tmp_path: Path, log: Path) -> None:
+    """``edge tune`` reaches the daemon (as the admin) and is answered."""
+    user, password = (tmp_path / "state" / "credentials" / "admin").read_text().strip().split(
+        ":", 1)
+    admin = mqtt.client(config.Mqtt(host="127.0.0.1", port=port, username=user,
+                                    password=password), "test-admin")
+    got: queue.Queue[bytes] = queue.Queue()
+    admin.on_message = lambda _c, _u, msg: got.put(bytes(msg.payload))
+    admin.connect("127.0.0.1", port)
+    admin.loop_start()
+    try:
+        admin.subscribe("edge/control/reply/t1", 0)
+        time.sleep(0.3)
+        admin.publish("edge/control", json.dumps({"id": "t1", "cmd": "tune",
+                                                  "set": {"rate": 50}, "persist": False,
+                                                  "reply_to": "edge/control/reply/t1"}), qos=1)
+        answer = json.loads(got.get(timeout=10))
+        assert answer["status"] == "ok" and answer["data"]["rate"] == 50, answer
+    except queue.Empty:
+        raise AssertionError(f"no reply to tune: {log.read_text()[-2000:]}") from None
+    finally:
+        admin.loop_stop()
+        admin.disconnect()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_run_is_one_process_with_accounts(backend: str, tmp_path: Path) -> None:
+    proc, port, _, log = _start(tmp_path, backend)
+    try:
+        _corrected_flow(port, log)
+        _tune(port, tmp_path, log)
+        kids = _children(proc.pid)
+        # the broker and the daemon are this process; Mosquitto is its only child
+        assert len(kids) == (1 if backend == "mosquitto" else 0), kids
+    finally:
+        if proc.poll() is None:
+            _stops(proc, log)
+
+
+def test_run_separate_supervises_two_children(tmp_path: Path) -> None:
+    proc, port, _, log = _start(tmp_path, "amqtt", "--separate")
+    try:
+        _corrected_flow(port, log)
+        assert len(_children(proc.pid)) == 2
+        # the process that stays is the lean supervisor: no click, numpy, paho or amqtt
+        assert b"edge.supervise" in Path(f"/proc/{proc.pid}/cmdline").read_bytes()
+        assert "numpy" not in Path(f"/proc/{proc.pid}/maps").read_text()
+    finally:
+        if proc.poll() is None:
+            _stops(proc, log)
+
+
+def test_daemon_thread_restarts_after_a_failure(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A daemon that fails is started again (after its backoff); one that returns is done."""
+    from edge import appliance, daemon
+
+    calls: list[float] = []
+
+    def run(self: daemon.Daemon) -> int:
+        calls.append(time.monotonic())
+        if len(calls) == 1:
+            raise RuntimeError("injected fault")
+        return 0
+
+    monkeypatch.setattr(daemon.Daemon, "run", run)
+    worker = appliance.DaemonThread(config.Config(), None)
+    worker.start()
+    assert worker.thread is not None
+    worker.thread.join(10)
+    assert not worker.thread.is_alive()
+    assert len(calls) == 2 and calls[1] - calls[0] >= 0.5  # Backoff(0.5, 5.0)
+    worker.shutdown()
