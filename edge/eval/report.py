@@ -16,6 +16,7 @@ import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,9 @@ from edge.core import clean, frame, offline, topology
 from edge.core.pipeline import SensorPipeline
 from edge.core.recording import Record
 from edge.eval import baselines, bvh, metrics, simulate
+
+if TYPE_CHECKING:
+    from edge.eval.withheld import RealResult
 
 Array = npt.NDArray[np.float64]
 
@@ -158,6 +162,7 @@ class Evaluation:
     outputs: dict[str, list[Record]] = dataclasses.field(default_factory=dict)
     example: Clip | None = None
     cost: dict[str, float] = dataclasses.field(default_factory=dict)
+    withheld: RealResult | None = None  # the judge on real data (edge.eval.withheld)
 
 
 def _quiet(_message: str) -> None:
@@ -260,6 +265,11 @@ def table(rows: dict[str, dict[str, float]], columns: tuple[tuple[str, str], ...
 def render(ev: Evaluation) -> str:
     """The whole report as Markdown text."""
     parts = []
+    if ev.withheld is not None and ev.withheld.table:
+        from edge.eval import withheld
+
+        parts.append("### Real Kinect v2 recordings: error at display time on the withheld "
+                     "frames\n\n" + withheld.render(ev.withheld))
     for set_name, rows in ev.sets.items():
         names = [c.split(": ", 1)[1] for c in ev.clips if c.startswith(set_name + ":")]
         parts.append(f"### Simulated Kinect, {set_name} set ({'; '.join(names)})\n\n"
@@ -286,6 +296,12 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
     specs = {k: v for k, v in specs.items() if v}
     ev = evaluate(specs, cfg, log)
     if real:
+        from edge.eval import withheld
+
+        caps = withheld.captures(data)
+        if caps:
+            log(f"  withheld frames of {len(caps)} real recordings")
+            ev.withheld = withheld.evaluate(caps, cfg, log=log)
         recordings = real_recordings(data)
         if recordings:
             log(f"  real recordings: {len(recordings)}")
