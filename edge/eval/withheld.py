@@ -186,8 +186,8 @@ def _refs(withheld: list[frame.Frame]) -> _Refs:
             xs.append(b.xyz)
             ss.append(b.state == T)
     r = _Refs()
-    for b, (ts, xs, ss) in per.items():
-        r.t[b], r.xyz[b], r.tracked[b] = np.array(ts), np.stack(xs), np.stack(ss)
+    for key, (ts, xs, ss) in per.items():
+        r.t[key], r.xyz[key], r.tracked[key] = np.array(ts), np.stack(xs), np.stack(ss)
     return r
 
 
