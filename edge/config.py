@@ -101,14 +101,20 @@ class Pipeline:
                           "a tracked bone off by more as fitted)", 0.0, 1.0)
     bone_tolerance: float = _f(0.002, "edge: the output holds every bone within this relative "
                                "deviation of its learned length", 0.0, 1.0)
+    bone_fit: float = _f(0.0, "edge: the bone-length fit may move a tracked joint by at most this "
+                         "many σ of its learned measurement noise (0: tracked joints stay where "
+                         "the filter puts them; estimated and inferred joints take the fit)",
+                         0.0, 100.0)
     bone_samples: int = _f(7, "edge: a bone's length is the median of its first this many "
                            "samples, then follows bone_halflife", 1, 1000)
     bone_halflife: float = _f(60.0, "edge: half-life of the learned bone lengths after "
                               "bone_samples, s", 0.01, 1e6)
-    process_noise: float = _f(1.0, "Kalman: white-acceleration density, m²/s³", 1e-6, 1e4)
+    process_noise: float = _f(30.0, "Kalman: white-acceleration density, m²/s³ (edge: times the "
+                              "group factor)", 1e-6, 1e4)
     adapt_speed: float = _f(1.0, "edge: process noise grows by (speed/adapt_speed)², to 4× at "
                             "most, m/s; 0 off", 0.0, 100.0)
-    noise_tracked: float = _f(0.008, "measurement noise of a tracked joint, m (1 σ)", 1e-5, 1.0)
+    noise_tracked: float = _f(0.008, "measurement noise of a tracked joint, m (1 σ); edge starts "
+                              "from it and learns each group's online", 1e-5, 1.0)
     noise_inferred: float = _f(0.02, "measurement noise of an inferred joint, m (1 σ)", 1e-5, 1.0)
     noise_estimated: float = _f(0.06, "measurement noise of an estimated joint, m (1 σ)",
                                 1e-5, 1.0)
@@ -117,19 +123,19 @@ class Pipeline:
     max_predict: float = _f(0.1, "longest prediction past the newest frame, s", 0.0, 2.0)
     lead: float = _f(0.01, "edge: extra prediction ahead of the estimated capture time, s",
                      -1.0, 1.0)
-    blend: float = _f(0.02, "edge: a correction is blended into the shown pose over this time "
+    blend: float = _f(0.0, "edge: a correction is blended into the shown pose over this time "
                       "constant instead of jumping, s; 0 off", 0.0, 1.0)
-    max_speed: float = _f(8.0, "edge: no joint is shown moving faster than this; a larger step is "
+    max_speed: float = _f(20.0, "edge: no joint is shown moving faster than this; a larger step is "
                           "spread over frames, m/s; 0 off", 0.0, 1000.0)
     smooth_noise: float = _f(0.1, "edge clean --smooth: noise of a corrected frame the offline "
                              "smoother assumes, m (1 σ)", 1e-5, 1.0)
-    torso_noise: float = _f(3.2, "edge: process-noise factor for torso joints", 0.0, 100.0)
-    head_noise: float = _f(1.2, "edge: process-noise factor for the neck and head", 0.0, 100.0)
+    torso_noise: float = _f(1.0, "edge: process-noise factor for torso joints", 0.0, 100.0)
+    head_noise: float = _f(1.0, "edge: process-noise factor for the neck and head", 0.0, 100.0)
     arm_noise: float = _f(1.0, "edge: process-noise factor for elbows and wrists", 0.0, 100.0)
-    hand_noise: float = _f(0.75, "edge: process-noise factor for hands, tips and thumbs", 0.0,
+    hand_noise: float = _f(1.0, "edge: process-noise factor for hands, tips and thumbs", 0.0,
                            100.0)
-    leg_noise: float = _f(0.4, "edge: process-noise factor for knees and ankles", 0.0, 100.0)
-    foot_noise: float = _f(0.4, "edge: process-noise factor for feet", 0.0, 100.0)
+    leg_noise: float = _f(10.0, "edge: process-noise factor for knees and ankles", 0.0, 100.0)
+    foot_noise: float = _f(10.0, "edge: process-noise factor for feet", 0.0, 100.0)
 
 
 @dataclass(frozen=True)

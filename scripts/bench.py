@@ -1,12 +1,18 @@
 """Per-frame cost of the core, side by side in one run (see docs/performance.md).
 
 parse / push (correct + filter) / tick (predict + hold lengths) / serialize, for 1 and 6
-bodies, and the same Kalman filter written as a plain per-joint loop beside the bank.
+bodies, for today's pipeline and, beside it, the pipeline as it was at commit ``BEFORE`` (loaded
+from git into a temporary package, so both are measured in the same run), and the same Kalman
+filter written as a plain per-joint loop beside the bank.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -18,6 +24,28 @@ from edge.core import frame, topology
 from edge.core.pipeline import SensorPipeline
 
 ROOT = Path(__file__).resolve().parents[1]
+BEFORE = "2464c1e"  # the per-body pipeline, before the per-sensor rewrite
+
+
+def load_before(tmp: Path) -> type[SensorPipeline] | None:
+    """``SensorPipeline`` as it was at ``BEFORE`` (its pipeline, correct and smooth modules in
+    a temporary package ``edge_before``), or None outside a git checkout."""
+    pkg = tmp / "edge_before"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    for name in ("pipeline", "correct", "smooth"):
+        try:
+            src = subprocess.run(["git", "-C", str(ROOT), "show", f"{BEFORE}:edge/core/{name}.py"],
+                                 check=True, capture_output=True, text=True).stdout
+        except (OSError, subprocess.CalledProcessError):
+            return None
+        src = src.replace("from edge.core import correct, smooth",
+                          "from edge_before import correct, smooth")
+        (pkg / f"{name}.py").write_text(src)
+    sys.path.insert(0, str(tmp))
+    module = importlib.import_module("edge_before.pipeline")
+    cls: type[SensorPipeline] = module.SensorPipeline
+    return cls
 
 
 def best(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
@@ -52,6 +80,34 @@ class JointFilter:
         self.P = (np.eye(6) - K @ self.H) @ self.P
 
 
+def measure(impl: type[SensorPipeline], frames: list[frame.Frame], nb: int, n: int,
+            label: str, topo: topology.Topology) -> float:
+    """Print one row (parse, push, tick, serialize µs) and return push + tick µs."""
+    bodies = [tuple(frame.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
+                    for i in range(nb)) for f in frames]
+    seq = [frame.Frame(k, f.t, b) for k, (f, b) in enumerate(zip(frames, bodies, strict=True))]
+    payloads = [frame.serialize(f) for f in seq]
+    pipe = impl(config.Pipeline(), topo)
+    state = {"k": 0, "t": 0.0}
+
+    def push() -> None:
+        k = state["k"] = state["k"] + 1
+        state["t"] += 1 / 30
+        f = seq[int(k) % len(seq)]
+        pipe.push(frame.Frame(int(k), state["t"], f.bodies), state["t"])
+
+    for _ in range(50):
+        push()
+    out = pipe.tick(state["t"])
+    assert out is not None
+    t_parse = best(lambda: frame.parse(payloads[5]), n)
+    t_push = best(push, n)
+    t_tick = best(lambda: pipe.tick(state["t"] + 0.01), n)
+    t_ser = best(lambda: frame.serialize(out), n)
+    print(f"{label:>18} {nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f}")
+    return t_push + t_tick
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000, help="calls per measurement")
@@ -59,31 +115,23 @@ def main() -> None:
     topo = topology.get()
     recs = list(importers.laban(ROOT / "tests/data/Ges01_wavehand.csv"))
     frames = [frame.parse(r.payload) for r in recs]
-    print(f"{'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} {'serialize':>10}  (µs per frame)")
-    for nb in (1, 6):
-        bodies = [tuple(frame.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
-                        for i in range(nb)) for f in frames]
-        seq = [frame.Frame(k, f.t, b) for k, (f, b) in enumerate(zip(frames, bodies,
-                                                                     strict=True))]
-        payloads = [frame.serialize(f) for f in seq]
-        pipe = SensorPipeline(config.Pipeline(), topo)
-        state = {"k": 0, "t": 0.0}
-
-        def push() -> None:
-            k = state["k"] = state["k"] + 1
-            state["t"] += 1 / 30
-            f = seq[int(k) % len(seq)]
-            pipe.push(frame.Frame(int(k), state["t"], f.bodies), state["t"])
-
-        for _ in range(50):
-            push()
-        out = pipe.tick(state["t"])
-        assert out is not None
-        t_parse = best(lambda: frame.parse(payloads[5]), args.n)
-        t_push = best(push, args.n)
-        t_tick = best(lambda: pipe.tick(state["t"] + 0.01), args.n)
-        t_ser = best(lambda: frame.serialize(out), args.n)
-        print(f"{nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        before = load_before(Path(tmp))
+        impls: list[tuple[str, type[SensorPipeline]]] = [("after", SensorPipeline)]
+        if before is not None:
+            impls.insert(0, (f"before ({BEFORE})", before))
+        print(f"{'pipeline':>18} {'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} "
+              f"{'serialize':>10}  (µs per frame)")
+        cost: dict[tuple[str, int], float] = {}
+        for label, impl in impls:
+            for nb in (1, 6):
+                cost[label, nb] = measure(impl, frames, nb, args.n, label, topo)
+        print("\npush + tick of a 6-body frame ÷ a 1-body frame: " + ", ".join(
+            f"{label} {cost[label, 6] / cost[label, 1]:.2f}×" for label, _ in impls))
+        if before is not None:
+            b = f"before ({BEFORE})"
+            print("after ÷ before, push + tick: " + ", ".join(
+                f"{nb} bodies {cost['after', nb] / cost[b, nb]:.2f}×" for nb in (1, 6)))
 
     # the same filter: one bank over 25 joints against 25 per-joint filter objects
     rng = np.random.default_rng(0)

@@ -210,16 +210,25 @@ def body_axes(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known
     default = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # untaught: the hips along ±x
     h = np.where(hip_known[..., None], hip_dir, default)
     alpha = np.arctan2(h[..., 2], h[..., 0])
-    yd = np.cross(y[:, None], d)
+    yd = _cross(np.broadcast_to(y[:, None], d.shape), d)
     x_est = d * np.cos(alpha)[..., None] + yd * np.sin(alpha)[..., None]
     tracked = state == T
     w = tracked[:, [left, right]] & tracked[:, [o]]
     x = np.einsum("kh,khd->kd", w.astype(np.float64), x_est)
     nx = np.linalg.norm(x, axis=-1, keepdims=True)
     x = x / np.maximum(nx, 1e-9)
-    rot = np.stack([x, y, np.cross(x, y)], axis=-1)
+    rot = np.stack([x, y, _cross(x, y)], axis=-1)
     ok = w.any(axis=1) & tracked[:, u] & tracked[:, o] & (nx[:, 0] > 0.5)
     return np.where(ok[:, None, None], rot, prev)
+
+
+def _cross(a: Array, b: Array) -> Array:
+    """a × b over the last axis (np.cross without its axis bookkeeping)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def body_axes_one(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known: Mask,

@@ -1,0 +1,233 @@
+"""Track every joint of every body of one sensor: the Kalman bank with its noise learned online.
+
+``Tracker.update`` takes the K corrected bodies of one frame at once and runs predict → gate →
+update over all their joints (``smooth.KalmanBank``); ``Tracker.pose`` predicts them to a display
+time. The measurement noise of a tracked joint is not a constant: it is estimated per body and
+per joint group from the innovations, whose variance per axis is E[y²] = P⁻ + r² for a filter
+that fits its data, so r² ≈ mean(|y|²/3 − P⁻) over the group's tracked joints, followed with a
+time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` times the estimate, so a glitch
+barely moves it). A quiet sensor at 2 m and a noisy one at 4 m then get the filter each needs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from edge import config
+from edge.core import smooth
+from edge.core.frame import E, F, I, T
+from edge.core.topology import GROUPS, Topology
+
+Array = npt.NDArray[np.float64]
+Rows = npt.NDArray[np.intp]
+
+INIT_POS = 0.05  # m: edge's uncertainty of a body's first position
+ADAPT_CAP = 3.0  # speed raises the process noise to at most 1 + this many times
+NOISE_TAU = 1.5  # s: time constant of the learned measurement noise
+CLIP = 9.0  # a noise sample counts for at most this many times the current estimate
+GAIN0 = 0.5  # the prediction gain before anything is learned
+NOISE_MIN, NOISE_MAX = 0.001, 0.05  # m: the learned σ of a tracked joint stays within
+
+
+class Tracker:
+    """Per slot: the Kalman filters of its joints, the learned noise, the correction blend."""
+
+    def __init__(self, slots: int, topo: Topology, cfg: config.Pipeline) -> None:
+        J = topo.n_joints
+        self.topo = topo
+        self.gi = np.array([GROUPS.index(g) for g in topo.group])  # (J,) group of each joint
+        self.onehot = np.eye(len(GROUPS))[self.gi]  # (J,G)
+        self.bank = smooth.KalmanBank(slots, J)
+        self.tf = np.zeros(slots)  # time of each slot's newest measurement (sensor clock)
+        self.fresh = np.ones(slots, dtype=bool)  # started by the next measurement
+        self.r2g = np.zeros((slots, len(GROUPS)))  # learned tracked-joint noise, m² per axis
+        self.blend_x = np.zeros((slots, J, 3))
+        self.blend_t = np.zeros(slots)
+        # the learned prediction gain per group: sums of (v dt)·(z − x) and |v dt|²
+        self.z_last = np.zeros((slots, J, 3))  # the newest measurement and the step into it
+        self.d_last = np.zeros((slots, J, 3))
+        self.t_last = np.zeros((slots, J), dtype=bool)  # tracked in the newest frame
+        self.t_prev_ = np.zeros((slots, J), dtype=bool)  # and in the one before
+        self.g_num = np.zeros((slots, len(GROUPS)))
+        self.g_den = np.zeros((slots, len(GROUPS)))
+        self.gain = np.zeros((slots, len(GROUPS)))
+        self.configure(cfg)
+        self.r2g[:] = cfg.noise_tracked**2
+        self.gain[:] = GAIN0 if self.edge else 1.0
+
+    def configure(self, cfg: config.Pipeline) -> None:
+        self.cfg = cfg
+        self.edge = cfg.method == "edge"
+        if self.edge:  # per joint group; the paper's Kalman filter has one process noise
+            factor = np.array([getattr(cfg, f"{g}_noise") for g in GROUPS])
+            self.q = cfg.process_noise * factor[self.gi]
+        else:
+            self.q = np.full(self.topo.n_joints, cfg.process_noise)
+        self.q_speed = self.q / max(cfg.adapt_speed, 1e-9) ** 2
+        self.q_cap = ADAPT_CAP * self.q
+        self.gate2 = max(3.0 * cfg.gate**2, 1e-300)  # d² is χ² with 3 dof: gate σ per axis
+
+    def reset(self, row: int) -> None:
+        self.fresh[row] = True
+        self.r2g[row] = self.cfg.noise_tracked**2
+        self.blend_x[row] = 0.0
+        self.t_last[row] = False
+        self.t_prev_[row] = False
+        self.g_num[row] = 0.0
+        self.g_den[row] = 0.0
+        self.gain[row] = GAIN0 if self.edge else 1.0
+
+    def noise(self, rows: Rows, state: npt.NDArray[np.int8]) -> Array:
+        """Measurement variance per axis (K,J), m², by corrected state."""
+        cfg = self.cfg
+        if self.edge:
+            tracked = self.r2g[rows][:, self.gi]
+        else:
+            tracked = np.full(state.shape, cfg.noise_tracked**2)
+        r2 = np.where((state == T) | (state == F), tracked, cfg.noise_estimated**2)
+        return np.where(state == I, np.maximum(cfg.noise_inferred**2, 4.0 * tracked), r2)
+
+    def update(self, rows: Rows, z: Array, state: npt.NDArray[np.int8], t: float,
+               arrival: float, offset: float) -> npt.NDArray[np.int8]:
+        """Filter the K bodies' measurements ``z`` (K,J,3) captured at ``t``; returns the
+        states to show (a joint the gate refused is shown as estimated)."""
+        cfg, bank = self.cfg, self.bank
+        r2 = self.noise(rows, state)
+        new = self.fresh[rows]
+        if new.any():  # a body just appeared, or the clock jumped
+            # edge does not take a first frame at its word (it may hold a glitch): the start
+            # position gets at least INIT_POS of uncertainty, so the next frames can pull it
+            r = rows[new]
+            bank.start(r, z[new], np.maximum(r2[new], INIT_POS**2) if self.edge else r2[new])
+            self.fresh[r] = False
+            self.blend_x[r] = 0.0
+            self.blend_t[r] = arrival
+            self.tf[r] = t
+            if new.all():
+                return state
+            old = ~new
+            rows, z, r2, part = rows[old], z[old], r2[old], state[old].copy()
+        else:
+            old = None
+            part = state.copy()
+        dt = np.maximum(t - self.tf[rows], 1e-4)
+        q = self.q
+        if self.edge and cfg.adapt_speed > 0:  # q (1 + min(|v|²/a², 3)): fast joints turn
+            v = bank.v[rows]  # faster; capped, or noise in v would feed itself through q
+            q = np.minimum(np.einsum("kjd,kjd->kj", v, v) * self.q_speed, self.q_cap) + self.q
+        if self.edge:
+            g = self.gain[rows][:, self.gi]  # (K,J)
+            vdt = bank.v[rows] * dt[:, None, None]  # the step at full velocity, v dt
+            seen = bank.x[rows]
+            self._predict(rows, dt, q, g)
+        else:
+            bank.predict(rows, dt, q)
+        y, S, d2 = bank.innovation(rows, z, r2)
+        far = d2 > self.gate2 if self.edge and cfg.gate > 0 else np.zeros(d2.shape, bool)
+        if self.edge:
+            self._learn_noise(rows, z, part == T, dt)
+            self._learn_gain(rows, vdt, z - seen, (part == T) & ~far, dt)
+        if far.any():
+            # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
+            # S' = S max(1, d²/gate²), so its pull k·y shrinks as 1/|y| (a glitch moves
+            # nothing, a real move is taken up over a few frames as the prediction grows
+            # uncertain); joints pulled less than a quarter of the way are shown as estimated
+            S = S * np.maximum(d2 * (1.0 / self.gate2), 1.0)
+            part[d2 > 4.0 * self.gate2] = E
+        k0, k1 = bank.update(rows, y, S, None)
+        if self.edge and cfg.blend > 0:
+            # the shown pose would jump by Δ = (k0 + k1 h) y at the next tick; instead it
+            # carries −Δ, decaying with time constant ``blend``
+            h = min(max(arrival - offset + cfg.lead - t, 0.0), cfg.max_predict)
+            age = np.maximum(arrival - self.blend_t[rows], 0.0)
+            blend = self.blend_x[rows] * np.exp(-age / cfg.blend)[:, None, None]
+            gh = h * self.gain[rows][:, self.gi] if self.edge else h
+            blend -= (k0 + gh * k1)[..., None] * y
+            self.blend_x[rows] = blend
+            self.blend_t[rows] = arrival
+        self.tf[rows] = t
+        if old is None:
+            return part
+        out = state.copy()
+        out[old] = part
+        return out
+
+    def _predict(self, rows: Rows, dt: Array, q: Array, g: Array) -> None:
+        """Predict with the velocity taken at gain g (K,J): F = [[1, g dt], [0, 1]],
+        x = x + g v dt;  P = F P Fᵀ + Q."""
+        bank = self.bank
+        e = dt[:, None]
+        ge = g * e
+        pp, pv, vv = bank.pp[rows], bank.pv[rows], bank.vv[rows]
+        qd = q * e
+        bank.pp[rows] = pp + ge * (2.0 * pv + ge * vv) + qd * e * e / 3.0
+        bank.pv[rows] = pv + ge * vv + 0.5 * qd * e
+        bank.vv[rows] = vv + qd
+        bank.x[rows] += bank.v[rows] * ge[..., None]
+
+    def _learn_gain(self, rows: Rows, unit: Array, moved: Array, use: npt.NDArray[np.bool_],
+                    dt: Array) -> None:
+        """The prediction gain per group that would have predicted the new measurements
+        best: g = Σ (v dt)·(z − x) / Σ |v dt|², over the group's tracked joints, followed with
+        time constant ``NOISE_TAU``, within [0, 1]. Where the sensor's reading wanders more
+        than it moves (feet of a person standing) g falls to 0 and the last reading is the
+        best guess; where people move it rises."""
+        num = np.einsum("kjd,kjd->kj", unit, moved) * use @ self.onehot
+        den = np.einsum("kjd,kjd->kj", unit, unit) * use @ self.onehot
+        a = (1.0 - np.exp(-dt / NOISE_TAU))[:, None]
+        gn = self.g_num[rows] + a * (num - self.g_num[rows])
+        gd = self.g_den[rows] + a * (den - self.g_den[rows])
+        self.g_num[rows], self.g_den[rows] = gn, gd
+        self.gain[rows] = np.where(gd > 1e-12, np.clip(gn / np.maximum(gd, 1e-30), 0.0, 1.0),
+                                   self.gain[rows])
+
+    def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], dt: Array
+                     ) -> None:
+        """The white part of the measurement noise, per group, from the steps between
+        measurements: for a reading that is motion (or slow wander) plus white noise of
+        variance r² per axis, two successive steps d_k = z_k − z_{k−1} share one noise sample
+        with opposite signs, so E[d_k · d_{k−1}] = −3 r² + (motion, which only raises it):
+        r² ≈ −mean(d_k · d_{k−1})/3 over the group's joints tracked in all three frames,
+        followed with time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` r²). Motion
+        makes it err low, towards following the sensor, never towards lag."""
+        d = z - self.z_last[rows]
+        use = tracked & self.t_last[rows]
+        both = use & self.t_prev(rows)
+        r2g = self.r2g[rows]  # (K,G)
+        own = r2g[:, self.gi]
+        sample = -np.einsum("kjd,kjd->kj", d, self.d_last[rows]) * (1.0 / 3.0)
+        sample = np.minimum(np.maximum(sample, 0.0), CLIP * own) * both
+        n = both @ self.onehot  # (K,G) joints per group
+        mean = (sample @ self.onehot) / np.maximum(n, 1.0)
+        a = (1.0 - np.exp(-dt / NOISE_TAU))[:, None] * (n > 0)
+        r2g += a * (mean - r2g)
+        self.r2g[rows] = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
+        self.z_last[rows] = z
+        self.d_last[rows] = np.where(use[..., None], d, 0.0)
+        self.t_prev_[rows] = use
+        self.t_last[rows] = tracked
+
+    def t_prev(self, rows: Rows) -> npt.NDArray[np.bool_]:
+        return self.t_prev_[rows]
+
+    def pose(self, rows: Rows, target: float, now: float) -> tuple[Array, Array, Array]:
+        """Positions (K,J,3) predicted to sensor time ``target`` (at most ``max_predict``
+        past each slot's newest frame), their variances (K,J) m², and the pose times (K,)."""
+        cfg, bank = self.cfg, self.bank
+        h = np.minimum(np.maximum(target - self.tf[rows], 0.0), cfg.max_predict)
+        g = self.gain[rows][:, self.gi] if self.edge else 1.0
+        e = h[:, None] * g
+        pos = bank.x[rows] + bank.v[rows] * e[..., None]  # x + g v h
+        # P_pp(h) = P_pp + 2h P_pv + h² P_vv + q h³/3
+        var = bank.pp[rows] + e * (2.0 * bank.pv[rows] + e * (bank.vv[rows] + self.q * e / 3.0))
+        if self.edge and cfg.blend > 0:
+            keep = np.exp(-np.maximum(now - self.blend_t[rows], 0.0) / cfg.blend)
+            pos += self.blend_x[rows] * keep[:, None, None]
+        return pos, var, self.tf[rows] + h
+
+    def sigma(self, rows: Rows) -> Array:
+        """(K,J) the learned measurement σ of each joint's group, m."""
+        return np.sqrt(self.r2g[rows][:, self.gi])
+
+

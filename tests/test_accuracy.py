@@ -1,0 +1,54 @@
+"""Regression: on a real Kinect v2 recording, thinned as the paper's link sends it, edge shows
+frames closer to the withheld ones than sample-and-hold does (edge.eval.withheld)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge import config
+from edge.eval import report, withheld
+
+DATA = Path(__file__).parent / "data"
+BUNDLED = Path(__file__).parents[1] / "edge" / "data"
+
+
+def _judge(path: Path, rate: float) -> dict[str, dict[str, float]]:
+    run = report.runners(config.Config())
+    cap = withheld.load(path)
+    return withheld.judge(cap, rate, {m: run[m] for m in ("hold", "edge")}, references=False)
+
+
+@pytest.mark.parametrize("rate", [20.0, 15.0])
+def test_edge_beats_sample_and_hold_on_withheld_frames(rate: float) -> None:
+    r = _judge(DATA / "Ges01_wavehand.csv", rate)
+    assert r["edge"]["err_mm"] < 0.9 * r["hold"]["err_mm"]
+    assert r["edge"]["bias_max_mm"] < 10.0 + r["hold"]["bias_max_mm"]
+
+
+def test_edge_beats_sample_and_hold_on_another_bundled_recording() -> None:
+    r = _judge(BUNDLED / "Ges05_demopoint.csv", 20.0)
+    assert r["edge"]["err_mm"] < r["hold"]["err_mm"]
+
+
+def test_thinning_withholds_one_frame_in_three_at_20_hz() -> None:
+    cap = withheld.load(DATA / "Ges01_wavehand.csv")
+    th = withheld.thin(cap, 20.0, seed=3)
+    n = len(cap.frames)
+    assert abs(len(th.withheld) - n / 3) < 0.05 * n
+    delays = np.array([r.t - f.t for r, f in zip(th.sent, th.sent_frames, strict=True)])
+    assert delays.min() >= 0.010 and delays.max() <= 0.025
+    sent_t = {f.t for f in th.sent_frames}
+    assert not sent_t & {f.t for f in th.withheld}
+    assert withheld.thin(cap, 20.0, seed=3).sent == th.sent  # seeded
+
+
+def test_interpolated_output_scores_zero_against_itself() -> None:
+    cap = withheld.load(DATA / "Ges01_wavehand.csv")
+    refs = withheld._refs(cap.frames[10:40])
+    out = withheld.Output(np.array([f.t for f in cap.frames]),
+                          np.stack([f.bodies[0].xyz for f in cap.frames]))  # type: ignore[misc]
+    s = withheld.score({"0": out}, refs)
+    assert s["err_mm"] < 1e-9 and abs(s["shift_ms"]) < 1e-6 and s["bias_max_mm"] < 1e-9
