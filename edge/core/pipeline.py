@@ -156,8 +156,7 @@ class SensorPipeline:
     def _measure(self, rows: npt.NDArray[np.intp], xyz: Array, st: npt.NDArray[np.int8],
                  t: float, arrival: float) -> None:
         """The K bodies of one frame: correct, then filter, all at once."""
-        bad: npt.NDArray[np.bool_] = ~np.isfinite(xyz).all(axis=-1) | (np.abs(xyz) > FAR).any(
-            axis=-1)
+        bad = np.logical_or(~np.isfinite(xyz).all(axis=-1), (np.abs(xyz) > FAR).any(axis=-1))
         if bad.any():  # not a measurement: not tracked, at the origin
             xyz = np.where(bad[..., None], 0.0, xyz)
             st = np.where(bad, N, st).astype(np.int8)
