@@ -29,6 +29,7 @@ from edge.core.recording import Record
 from edge.eval import baselines, bvh, metrics, simulate
 
 if TYPE_CHECKING:
+    from edge.eval import suite
     from edge.eval.withheld import RealResult
 
 Array = npt.NDArray[np.float64]
@@ -163,6 +164,7 @@ class Evaluation:
     example: Clip | None = None
     cost: dict[str, float] = dataclasses.field(default_factory=dict)
     withheld: RealResult | None = None  # the judge on real data (edge.eval.withheld)
+    family: suite.Result | None = None
 
 
 def _quiet(_message: str) -> None:
@@ -277,6 +279,10 @@ def render(ev: Evaluation) -> str:
     if ev.real:
         parts.append(f"### Real Kinect v2 recordings, no truth ({len(ev.real_names)}: "
                      f"{', '.join(ev.real_names)})\n\n" + table(ev.real, FREE_COLUMNS))
+    if ev.family is not None and ev.family.rows:
+        from edge.eval import suite
+
+        parts.append("### The simulator family\n\n" + suite.render(ev.family))
     if ev.cost:
         parts.append(f"Per-frame cost, one body, 25 joints: push {ev.cost['push_us']:.0f} µs, "
                      f"tick {ev.cost['tick_us']:.0f} µs (CPU time, best of 3).")
@@ -286,8 +292,9 @@ def render(ev: Evaluation) -> str:
 def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
                cfg: config.Config | None = None, data: Path | None = None,
                log: Callable[[str], None] = _quiet, plots: bool = True,
-               real: bool = True) -> Evaluation:
-    """Evaluate, write ``report.md`` and the PNGs into ``out``, and return the results."""
+               real: bool = True, family: bool = True) -> Evaluation:
+    """Evaluate, write ``report.md`` and the PNGs into ``out``, and return the results.
+    ``family``: also score every method over the simulator family (``edge.eval.suite``)."""
     cfg = cfg or config.Config()
     data = data or shared_data()
     specs = default_specs(quick, data)
@@ -306,6 +313,11 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
         if recordings:
             log(f"  real recordings: {len(recordings)}")
             evaluate_real(ev, recordings, cfg)
+    if family:
+        from edge.eval import family as fam
+        from edge.eval import suite
+
+        ev.family = suite.evaluate(fam.family(quick, data), cfg, log=log)
     if ev.example is not None:
         ev.cost = measure_cost(ev.example, cfg)
     out.mkdir(parents=True, exist_ok=True)
