@@ -109,7 +109,7 @@ class Pipeline:
                            "samples, then follows bone_halflife", 1, 1000)
     bone_halflife: float = _f(60.0, "edge: half-life of the learned bone lengths after "
                               "bone_samples, s", 0.01, 1e6)
-    process_noise: float = _f(30.0, "Kalman: white-acceleration density, m²/s³ (edge: times the "
+    process_noise: float = _f(10.0, "Kalman: white-acceleration density, m²/s³ (edge: times the "
                               "group factor)", 1e-6, 1e4)
     adapt_speed: float = _f(1.0, "edge: process noise grows by (speed/adapt_speed)², to 4× at "
                             "most, m/s; 0 off", 0.0, 100.0)
@@ -118,14 +118,14 @@ class Pipeline:
     noise_inferred: float = _f(0.02, "measurement noise of an inferred joint, m (1 σ)", 1e-5, 1.0)
     noise_estimated: float = _f(0.06, "measurement noise of an estimated joint, m (1 σ)",
                                 1e-5, 1.0)
-    gate: float = _f(12.0, "edge: a measurement more than this many σ off the prediction counts "
+    gate: float = _f(30.0, "edge: a measurement more than this many σ off the prediction counts "
                      "as that much noisier (soft gate); 0 off", 0.0, 1000.0)
     max_predict: float = _f(0.1, "longest prediction past the newest frame, s", 0.0, 2.0)
     lead: float = _f(0.01, "edge: extra prediction ahead of the estimated capture time, s",
                      -1.0, 1.0)
     blend: float = _f(0.0, "edge: a correction is blended into the shown pose over this time "
                       "constant instead of jumping, s; 0 off", 0.0, 1.0)
-    max_speed: float = _f(20.0, "edge: no joint is shown moving faster than this; a larger step is "
+    max_speed: float = _f(0.0, "edge: no joint is shown moving faster than this; a larger step is "
                           "spread over frames, m/s; 0 off", 0.0, 1000.0)
     smooth_noise: float = _f(0.1, "edge clean --smooth: noise of a corrected frame the offline "
                              "smoother assumes, m (1 σ)", 1e-5, 1.0)
@@ -134,8 +134,8 @@ class Pipeline:
     arm_noise: float = _f(1.0, "edge: process-noise factor for elbows and wrists", 0.0, 100.0)
     hand_noise: float = _f(1.0, "edge: process-noise factor for hands, tips and thumbs", 0.0,
                            100.0)
-    leg_noise: float = _f(10.0, "edge: process-noise factor for knees and ankles", 0.0, 100.0)
-    foot_noise: float = _f(10.0, "edge: process-noise factor for feet", 0.0, 100.0)
+    leg_noise: float = _f(1.0, "edge: process-noise factor for knees and ankles", 0.0, 100.0)
+    foot_noise: float = _f(1.0, "edge: process-noise factor for feet", 0.0, 100.0)
 
 
 @dataclass(frozen=True)

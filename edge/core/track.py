@@ -26,6 +26,9 @@ INIT_POS = 0.05  # m: edge's uncertainty of a body's first position
 ADAPT_CAP = 3.0  # speed raises the process noise to at most 1 + this many times
 NOISE_TAU = 1.5  # s: time constant of the learned measurement noise
 CLIP = 9.0  # a noise sample counts for at most this many times the current estimate
+WANDER0 = 0.01  # m²/s: the readings' wander before anything is learned (10 cm/√s)
+WANDER_MAX = 1.0  # m²/s
+VEL_GATE = 10.0  # the velocity's gate is this many times tighter than the position's
 GAIN0 = 0.5  # the prediction gain before anything is learned
 NOISE_MIN, NOISE_MAX = 0.001, 0.05  # m: the learned σ of a tracked joint stays within
 
@@ -42,6 +45,7 @@ class Tracker:
         self.tf = np.zeros(slots)  # time of each slot's newest measurement (sensor clock)
         self.fresh = np.ones(slots, dtype=bool)  # started by the next measurement
         self.r2g = np.zeros((slots, len(GROUPS)))  # learned tracked-joint noise, m² per axis
+        self.wg = np.zeros((slots, len(GROUPS)))  # learned wander of the readings, m²/s per axis
         self.blend_x = np.zeros((slots, J, 3))
         self.blend_t = np.zeros(slots)
         # the learned prediction gain per group: sums of (v dt)·(z − x) and |v dt|²
@@ -54,6 +58,7 @@ class Tracker:
         self.gain = np.zeros((slots, len(GROUPS)))
         self.configure(cfg)
         self.r2g[:] = cfg.noise_tracked**2
+        self.wg[:] = WANDER0
         self.gain[:] = GAIN0 if self.edge else 1.0
 
     def configure(self, cfg: config.Pipeline) -> None:
@@ -71,6 +76,7 @@ class Tracker:
     def reset(self, row: int) -> None:
         self.fresh[row] = True
         self.r2g[row] = self.cfg.noise_tracked**2
+        self.wg[row] = WANDER0
         self.blend_x[row] = 0.0
         self.t_last[row] = False
         self.t_prev_[row] = False
@@ -120,13 +126,15 @@ class Tracker:
             g = self.gain[rows][:, self.gi]  # (K,J)
             vdt = bank.v[rows] * dt[:, None, None]  # the step at full velocity, v dt
             seen = bank.x[rows]
-            self._predict(rows, dt, q, g)
+            w = self.wg[rows][:, self.gi] * dt[:, None]  # (K,J) the wander over dt
+            self._predict(rows, dt, q, g, w)
         else:
             bank.predict(rows, dt, q)
         y, S, d2 = bank.innovation(rows, z, r2)
         far = d2 > self.gate2 if self.edge and cfg.gate > 0 else np.zeros(d2.shape, bool)
         if self.edge:
             self._learn_noise(rows, z, part == T, dt)
+            self._learn_wander(rows, y, S - r2 - w, (part == T) & ~far, dt)
             self._learn_gain(rows, vdt, z - seen, (part == T) & ~far, dt)
         if far.any():
             # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
@@ -135,7 +143,12 @@ class Tracker:
             # uncertain); joints pulled less than a quarter of the way are shown as estimated
             S = S * np.maximum(d2 * (1.0 / self.gate2), 1.0)
             part[d2 > 4.0 * self.gate2] = E
-        k0, k1 = bank.update(rows, y, S, None)
+        if self.edge and cfg.gate > 0:
+            # a jump far beyond the noise is followed but not extrapolated: the velocity takes
+            # it as if VEL_GATE times further off (the velocity's own soft gate)
+            k0, k1 = self._update(rows, y, S, np.maximum(d2 * (VEL_GATE**2 / self.gate2), 1.0))
+        else:
+            k0, k1 = bank.update(rows, y, S, None)
         if self.edge and cfg.blend > 0:
             # the shown pose would jump by Δ = (k0 + k1 h) y at the next tick; instead it
             # carries −Δ, decaying with time constant ``blend``
@@ -153,15 +166,30 @@ class Tracker:
         out[old] = part
         return out
 
-    def _predict(self, rows: Rows, dt: Array, q: Array, g: Array) -> None:
+    def _update(self, rows: Rows, y: Array, S: Array, slow: Array) -> tuple[Array, Array]:
+        """``KalmanBank.update`` with the velocity gain divided by ``slow`` (K,J):
+        x = x + k0 y,  v = v + k1 y / slow,  P = (I − K H) P."""
+        bank = self.bank
+        pp, pv, vv = bank.pp[rows], bank.pv[rows], bank.vv[rows]
+        k0 = pp / S
+        k1 = pv / S / slow
+        bank.x[rows] += k0[..., None] * y
+        bank.v[rows] += k1[..., None] * y
+        bank.vv[rows] = vv - k1 * pv
+        bank.pv[rows] = pv * (1.0 - k0)
+        bank.pp[rows] = pp * (1.0 - k0)
+        return k0, k1
+
+    def _predict(self, rows: Rows, dt: Array, q: Array, g: Array, w: Array) -> None:
         """Predict with the velocity taken at gain g (K,J): F = [[1, g dt], [0, 1]],
-        x = x + g v dt;  P = F P Fᵀ + Q."""
+        x = x + g v dt;  P = F P Fᵀ + Q, where Q adds the readings' wander ``w`` (K,J) m² to
+        the position."""
         bank = self.bank
         e = dt[:, None]
         ge = g * e
         pp, pv, vv = bank.pp[rows], bank.pv[rows], bank.vv[rows]
         qd = q * e
-        bank.pp[rows] = pp + ge * (2.0 * pv + ge * vv) + qd * e * e / 3.0
+        bank.pp[rows] = pp + ge * (2.0 * pv + ge * vv) + qd * e * e / 3.0 + w
         bank.pv[rows] = pv + ge * vv + 0.5 * qd * e
         bank.vv[rows] = vv + qd
         bank.x[rows] += bank.v[rows] * ge[..., None]
@@ -181,6 +209,25 @@ class Tracker:
         self.g_num[rows], self.g_den[rows] = gn, gd
         self.gain[rows] = np.where(gd > 1e-12, np.clip(gn / np.maximum(gd, 1e-30), 0.0, 1.0),
                                    self.gain[rows])
+
+    def _learn_wander(self, rows: Rows, y: Array, prior: Array, use: npt.NDArray[np.bool_],
+                      dt: Array) -> None:
+        """How fast the readings wander beyond the motion model, per group (covariance
+        matching): for a filter that fits its data E[|y|²/3] = P⁻ + r², so the excess
+        |y|²/3 − r² − P⁻(without wander) over dt is a sample of the wander rate, m²/s,
+        followed with time constant ``NOISE_TAU`` (clipped like the noise). A Kinect's reading
+        of a joint drifts by centimetres over seconds, slowly enough that the withheld frame
+        shares it: the filter must follow it, not average it away."""
+        wg = self.wg[rows]
+        r2 = self.r2g[rows][:, self.gi]
+        own = wg[:, self.gi] * dt[:, None]
+        excess = np.einsum("kjd,kjd->kj", y, y) * (1.0 / 3.0) - r2 - prior
+        sample = np.minimum(np.maximum(excess, 0.0), CLIP * np.maximum(own, r2)) * use
+        n = use @ self.onehot
+        mean = (sample @ self.onehot) / np.maximum(n, 1.0) / dt[:, None]
+        a = (1.0 - np.exp(-dt / NOISE_TAU))[:, None] * (n > 0)
+        wg += a * (mean - wg)
+        self.wg[rows] = np.minimum(wg, WANDER_MAX)
 
     def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], dt: Array
                      ) -> None:
