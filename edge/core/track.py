@@ -29,6 +29,7 @@ CLIP = 9.0  # a noise sample counts for at most this many times the current esti
 WANDER0 = 0.01  # m²/s: the readings' wander before anything is learned (10 cm/√s)
 WANDER_MAX = 1.0  # m²/s
 VEL_GATE = 10.0  # the velocity's gate is this many times tighter than the position's
+GAIN_MIN = 0.0  # the prediction gain stays within [GAIN_MIN, 1]
 GAIN0 = 0.5  # the prediction gain before anything is learned
 NOISE_MIN, NOISE_MAX = 0.001, 0.05  # m: the learned σ of a tracked joint stays within
 
@@ -207,7 +208,7 @@ class Tracker:
         gn = self.g_num[rows] + a * (num - self.g_num[rows])
         gd = self.g_den[rows] + a * (den - self.g_den[rows])
         self.g_num[rows], self.g_den[rows] = gn, gd
-        self.gain[rows] = np.where(gd > 1e-12, np.clip(gn / np.maximum(gd, 1e-30), 0.0, 1.0),
+        self.gain[rows] = np.where(gd > 1e-12, np.clip(gn / np.maximum(gd, 1e-30), GAIN_MIN, 1.0),
                                    self.gain[rows])
 
     def _learn_wander(self, rows: Rows, y: Array, prior: Array, use: npt.NDArray[np.bool_],
