@@ -57,13 +57,25 @@ def _bone_cv(frames: list[frame.Frame]) -> float:
     return float(np.mean(lengths.std(axis=0) / lengths.mean(axis=0)))
 
 
-def test_edge_holds_bone_lengths_far_tighter_than_the_input() -> None:
+def test_edge_holds_bone_lengths_far_tighter_than_the_input_when_the_fit_may() -> None:
+    # bone_fit lets the length fit move tracked joints (by up to that many σ of their noise)
     items = laban_frames()
-    out = run_grid(SensorPipeline(config.Pipeline(), TOPO), items)
+    cfg = dataclasses.replace(config.Pipeline(), bone_fit=100.0)
+    out = run_grid(SensorPipeline(cfg, TOPO), items)
     raw_cv = _bone_cv([f for f, _ in items])
     out_cv = _bone_cv([o for _, o in out[30:]])
     assert out_cv < 0.015
     assert out_cv < raw_cv / 3
+
+
+def test_by_default_tracked_joints_keep_the_sensors_proportions() -> None:
+    # the default fit moves only joints the sensor did not track: bones between tracked
+    # joints vary as the sensor's do (issue 12: tracked joints stay at their measurements)
+    items = laban_frames()
+    out = run_grid(SensorPipeline(config.Pipeline(), TOPO), items)
+    raw_cv = _bone_cv([f for f, _ in items])
+    out_cv = _bone_cv([o for _, o in out[30:]])
+    assert 0.5 * raw_cv < out_cv < 1.25 * raw_cv
 
 
 def test_body_times_out_as_lost_once_then_returns() -> None:

@@ -4,7 +4,8 @@ The live pipeline must show each frame before the next measurement arrives, so i
 lags. A recording can look both ways: ``smooth_records`` runs a Rauch–Tung–Striebel smoother
 (``smooth.rts``; a forward Kalman pass, then a backward pass) over each body's track of corrected
 frames, per joint, on the same constant-velocity model and per-group process noise as the live
-filter, then holds every bone at the length learned by the end of the track.
+filter, then holds every bone at the length learned by the end of the track (a weighted fit that
+moves each joint by its own uncertainty, ``edge.core.fit``).
 
 Input is the corrected output of ``edge.core.clean.run`` (topics ``<corrected_prefix>/<sensor>``);
 raw records (``<raw_prefix>/<sensor>``) are first run through it. The output keeps every record's
@@ -21,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import clean, correct, frame, smooth, topology
+from edge.core import clean, correct, fit, frame, smooth, topology
 from edge.core.frame import E, F, I, N, T
 from edge.core.recording import Record
 from edge.core.topology import Topology
@@ -29,6 +30,7 @@ from edge.errors import FrameError
 
 Array = npt.NDArray[np.float64]
 
+SMOOTH_Q = 3.0  # m²/s³: white-acceleration density the smoother assumes (human motion)
 TAIL = 0.25  # the held bone lengths: the mean over this last fraction of a track
 
 
@@ -37,14 +39,14 @@ def smooth_track(xyz: Array, state: npt.NDArray[np.int8], tau: Array, cfg: confi
     """Smooth one body's track: ``xyz (n,J,3)`` m at times ``tau (n,)`` s, states ``(n,J)``.
 
     Forward Kalman filter with measurement noise ``smooth_noise`` (×2 inferred, ×4 estimated
-    or not tracked) and the live filter's process noise, then the RTS backward pass; finally
+    or not tracked) and process noise ``SMOOTH_Q`` per group, then the RTS backward pass; finally
     every bone is held at its mean length over the last ``TAIL`` of the track. Returns (n,J,3).
     """
     n, J = xyz.shape[:2]
     if n < 2:
         return xyz.copy()
     factor = np.array([getattr(cfg, f"{g}_noise") for g in topo.group])
-    q = cfg.process_noise * factor
+    q = SMOOTH_Q * factor  # the motion prior of a recording, not the live filter's
     sigma = np.zeros(5)
     sigma[[T, F]] = cfg.smooth_noise
     sigma[I] = 2.0 * cfg.smooth_noise
@@ -63,19 +65,20 @@ def smooth_track(xyz: Array, state: npt.NDArray[np.int8], tau: Array, cfg: confi
         x, v, P = smooth.update(x, v, P, y, S, use)
         xf[k], vf[k], Pf[k] = x, v, P
     out = np.empty_like(xyz)
+    var = np.empty((n, J))
     x, v, P = xf[-1], vf[-1], Pf[-1]
-    out[-1] = x
+    out[-1], var[-1] = x, P[..., 0]
     for k in range(n - 2, -1, -1):
         dt = max(float(tau[k + 1] - tau[k]), 1e-4)
         x, v, P = smooth.rts(xf[k], vf[k], Pf[k], xp[k + 1], vp[k + 1], Pp[k + 1], dt, x, v, P)
-        out[k] = x
+        out[k], var[k] = x, P[..., 0]
     tb = correct.tables(topo)
     tail = out[-max(2, int(TAIL * n)):]
     L = correct.lengths(correct.bone_vectors(tail, topo)).mean(axis=0)
-    tol = cfg.bone_tolerance
-    lo = np.broadcast_to(L * (1.0 - tol), (n, len(L)))
-    hi = np.broadcast_to(L * (1.0 + tol), (n, len(L)))
-    return correct.hold_lengths(out, lo, hi, tb)
+    # the lengths held by the weighted fit (edge.core.fit): each joint moves by its own
+    # smoothed uncertainty, not with every parent's correction down the chain
+    sigma = np.broadcast_to(np.maximum(cfg.bone_tolerance, 1e-4) * L, (n, len(L)))
+    return fit.fit_lengths(out, var, np.broadcast_to(L, (n, len(L))), sigma, tb)
 
 
 def _tracks(frames: list[frame.Frame], tau: Array, body: str, rate: float
