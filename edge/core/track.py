@@ -29,6 +29,7 @@ CLIP = 9.0  # a noise sample counts for at most this many times the current esti
 WANDER0 = 0.01  # m²/s: the readings' wander before anything is learned (10 cm/√s)
 WANDER_MAX = 1.0  # m²/s
 VEL_GATE = 10.0  # the velocity's gate is this many times tighter than the position's
+FULL_CV = True  # the filter predicts at full velocity; the gain applies to the display
 GAIN_MIN = 0.0  # the prediction gain stays within [GAIN_MIN, 1]
 GAIN0 = 0.5  # the prediction gain before anything is learned
 NOISE_MIN, NOISE_MAX = 0.001, 0.05  # m: the learned σ of a tracked joint stays within
@@ -128,7 +129,7 @@ class Tracker:
             vdt = bank.v[rows] * dt[:, None, None]  # the step at full velocity, v dt
             seen = bank.x[rows]
             w = self.wg[rows][:, self.gi] * dt[:, None]  # (K,J) the wander over dt
-            self._predict(rows, dt, q, g, w)
+            self._predict(rows, dt, q, np.ones_like(g) if FULL_CV else g, w)
         else:
             bank.predict(rows, dt, q)
         y, S, d2 = bank.innovation(rows, z, r2)
