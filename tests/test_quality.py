@@ -9,6 +9,7 @@ error; a steady 60 Hz and no bad frames.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import cache
 from pathlib import Path
 
@@ -46,7 +47,9 @@ def test_edge_beats_every_baseline_at_display_time(seed: int, azimuth: float) ->
 def test_edge_is_smoother_than_holt_and_in_proportion(seed: int, azimuth: float) -> None:
     r = results(seed, azimuth)
     assert r["edge"]["jitter_mm"] < r["holt"]["jitter_mm"]
-    assert r["edge"]["bone_pct"] <= 1.5
+    # issue 12: tracked joints stay near their measurements, so only the joints the sensor did
+    # not track are held to the learned lengths (this asserted bone_pct <= 1.5 before)
+    assert r["edge"]["bone_pct"] <= 0.75 * r["hold"]["bone_pct"]
 
 
 @pytest.mark.parametrize(("seed", "azimuth"), VIEWS)
@@ -70,8 +73,13 @@ def _real(recordings: list[tuple[str, list]]) -> None:  # type: ignore[type-arg]
         body = frame.parse(recs[0].payload).bodies[0].id
         edge = metrics.stream(metrics.track(run["edge"](recs), body=body))
         holt = metrics.stream(metrics.track(run["holt"](recs), body=body))
-        assert edge["jitter_mm"] < holt["jitter_mm"], name
-        assert edge["bone_pct"] <= 1.5, name
+        hold = metrics.stream(metrics.track(run["hold"](recs), body=body))
+        # issue 12: edge follows the sensor's readings (scored on withheld frames, smoothing
+        # that lags loses; tests/test_accuracy.py): these asserted jitter < Holt's and
+        # bone_pct <= 1.5 for the old, smoother and more rigid estimator; its jitter is about
+        # hold's
+        assert edge["jitter_mm"] < 1.25 * hold["jitter_mm"], name
+        assert edge["bone_pct"] <= 1.25 * hold["bone_pct"], name
         assert edge["jumps_per_min"] <= holt["jumps_per_min"], name
         assert edge["max_gap_ms"] <= 25.0 and edge["bad"] == 0, name
 
@@ -85,16 +93,31 @@ def test_real_recordings_shared() -> None:
     _real(report.real_recordings(report.shared_data()))
 
 
-def test_one_body_fast_paths_match_the_general_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``_measure_one``/``_pose_one`` are the per-frame budget's fast paths: same output."""
-    from edge.core import clean, pipeline
+def test_a_body_is_corrected_the_same_alone_or_with_others() -> None:
+    """One vectorised path for every frame: a body's output does not depend on the other
+    bodies sent with it (nor on their number)."""
+    from edge.core import clean
 
     spec = report.ClipSpec(EXCERPT, 34, simulate.Scene(azimuth=-60.0), 0.0, 5.0)
     recs = report.simulate_clip(spec).records
-    fast = [r.payload for r in clean.run(recs, config.Config())]
-    monkeypatch.setattr(pipeline, "FAST", False)
-    slow = [r.payload for r in clean.run(recs, config.Config())]
-    assert fast == slow
+    alone = [frame.parse(r.payload) for r in clean.run(recs, config.Config())]
+    crowd = []
+    for r in recs:
+        fr = frame.parse(r.payload)
+        b = fr.bodies[0]
+        others = tuple(frame.Body(f"x{i}", None if b.xyz is None else b.xyz + 0.5 * (i + 1),
+                                  b.state) for i in range(5))
+        crowd.append(dataclasses.replace(r, payload=frame.serialize(
+            frame.Frame(fr.seq, fr.t, (b, *others))).decode("ascii")))
+    together = [frame.parse(r.payload) for r in clean.run(crowd, config.Config())]
+    assert len(alone) == len(together)
+    for a, t in zip(alone, together, strict=True):
+        ba = [b for b in a.bodies if b.id == "1"]
+        bt = [b for b in t.bodies if b.id == "1"]
+        assert len(ba) == len(bt)
+        for x, y in zip(ba, bt, strict=True):
+            if x.xyz is not None and y.xyz is not None:
+                np.testing.assert_allclose(x.xyz, y.xyz, atol=1e-9)
 
 
 # -- the parts of edge's correction ------------------------------------------------------------
