@@ -109,7 +109,7 @@ class Pipeline:
                            "samples, then follows bone_halflife", 1, 1000)
     bone_halflife: float = _f(60.0, "edge: half-life of the learned bone lengths after "
                               "bone_samples, s", 0.01, 1e6)
-    process_noise: float = _f(10.0, "Kalman: white-acceleration density, m²/s³ (edge: times the "
+    process_noise: float = _f(3.0, "Kalman: white-acceleration density, m²/s³ (edge: times the "
                               "group factor)", 1e-6, 1e4)
     adapt_speed: float = _f(1.0, "edge: process noise grows by (speed/adapt_speed)², to 4× at "
                             "most, m/s; 0 off", 0.0, 100.0)
@@ -125,7 +125,7 @@ class Pipeline:
                      -1.0, 1.0)
     blend: float = _f(0.0, "edge: a correction is blended into the shown pose over this time "
                       "constant instead of jumping, s; 0 off", 0.0, 1.0)
-    max_speed: float = _f(0.0, "edge: no joint is shown moving faster than this; a larger step is "
+    max_speed: float = _f(8.0, "edge: no joint is shown moving faster than this; a larger step is "
                           "spread over frames, m/s; 0 off", 0.0, 1000.0)
     smooth_noise: float = _f(0.1, "edge clean --smooth: noise of a corrected frame the offline "
                              "smoother assumes, m (1 σ)", 1e-5, 1.0)
