@@ -40,6 +40,7 @@ Array = npt.NDArray[np.float64]
 
 CLOCK_JUMP = 2.0  # s: a sensor clock stepping further than this resets the filters
 FAR = 100.0  # m: a coordinate beyond this is not a measurement
+FIT_TAU = 0.05  # s: the length fit's correction is followed with this time constant
 
 
 class SensorPipeline:
@@ -68,6 +69,8 @@ class SensorPipeline:
         self.tracker = track.Tracker(S, self.topo, cfg)
         self.shown = np.zeros((S, J, 3))  # the pose last shown and when (speed limit)
         self.shown_t = np.full(S, -np.inf)
+        self.fit_x = np.zeros((S, J, 3))  # the length fit's correction, followed smoothly
+        self.fit_t = np.full(S, -np.inf)
 
     def configure(self, cfg: config.Pipeline) -> None:
         """Apply new parameters live; state survives unless the slot or window size changed."""
@@ -144,6 +147,7 @@ class SensorPipeline:
         self.paper.reset(row)
         self.tracker.reset(row)
         self.shown_t[row] = -np.inf
+        self.fit_t[row] = -np.inf
         self.arrived[row] = arrival
         return row
 
@@ -172,18 +176,26 @@ class SensorPipeline:
         self.arrived[rows] = arrival
 
     # -- output --------------------------------------------------------------------------
-    def _fit(self, rows: npt.NDArray[np.intp], pos: Array, var: Array) -> Array:
+    def _fit(self, rows: npt.NDArray[np.intp], pos: Array, var: Array, now: float) -> Array:
         """Hold the bones at their learned lengths, moving each joint by its uncertainty."""
         cfg = self.cfg
         st = self.state[rows]
         tracked = (st == T) | (st == F)  # T or F: the sensor saw it
-        if cfg.bone_fit <= 0.0 and tracked.all():
+        if cfg.bone_fit <= 0.0 and tracked.all() and not self.fit_x[rows].any():
             return pos  # nothing the fit may move
         w = np.where(tracked, var, np.maximum(var, cfg.noise_estimated**2))
         w = np.where(st == I, np.maximum(var, cfg.noise_inferred**2), w)
         cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
         L, sigma = self.proportions.held(rows)
-        return fit.fit_lengths(pos, w, L, sigma, self.tables, cap)
+        delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+        # the correction moves with the joints' states (a joint tracked, then inferred, is
+        # moved by the fit, then not): follow it with time constant FIT_TAU instead of jumping
+        age = now - self.fit_t[rows]
+        keep = np.where(np.isfinite(age), np.exp(-np.maximum(age, 0.0) / FIT_TAU), 0.0)
+        delta = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
+        self.fit_x[rows] = delta
+        self.fit_t[rows] = now
+        return pos + delta
 
     def _limit(self, rows: npt.NDArray[np.intp], pos: Array, now: float) -> Array:
         """Show no joint moving faster than ``max_speed``: a larger step since the last tick
@@ -222,7 +234,7 @@ class SensorPipeline:
             pos, var, t_pose = self.tracker.pose(rows, target, now)
             t_out = float(t_pose.max())
             if self.edge:
-                pos = self._fit(rows, pos, var)
+                pos = self._fit(rows, pos, var, now)
                 if cfg.max_speed > 0:
                     pos = self._limit(rows, pos, now)
             state = self.state[rows]

@@ -128,7 +128,8 @@ class Tracker:
             g = self.gain[rows][:, self.gi]  # (K,J)
             vdt = bank.v[rows] * dt[:, None, None]  # the step at full velocity, v dt
             seen = bank.x[rows]
-            w = self.wg[rows][:, self.gi] * dt[:, None]  # (K,J) the wander over dt
+            # (K,J) the wander over dt, of what the sensor tracks: an estimate does not wander
+            w = self.wg[rows][:, self.gi] * dt[:, None] * ((part == T) | (part == F))
             self._predict(rows, dt, q, np.ones_like(g) if FULL_CV else g, w)
         else:
             bank.predict(rows, dt, q)
