@@ -2,11 +2,12 @@
 
 State per body slot (S slots, B bones): learned lengths ``L (S,B)`` and how many samples made
 them, the body frame, and the last body-frame direction of every bone. ``correct`` takes the K
-bodies of one sensor frame at once — ``xyz (K,J,3)``, ``state (K,J)`` for slots ``rows (K,)`` —
-and returns the positions to filter and their corrected states: a tracked joint keeps its measurement (it
-is marked fitted, F, when its bone is off its learned length by more than ``tolerance``); a
-hidden one (not tracked) is rebuilt from its nearest seen ancestor along each hidden bone's last
-seen direction, turned with the body and with the swing of the anchor bone (E).
+bodies of one sensor frame at once (``xyz (K,J,3)``, ``state (K,J)`` for slots ``rows (K,)``)
+and returns the positions to filter and their corrected states: a tracked joint keeps its
+measurement (it is marked fitted, F, when its bone is off its learned length by more than
+``tolerance``); a hidden one (not tracked) is rebuilt from its nearest seen ancestor along each
+hidden bone's last seen direction, turned with the body and with the swing of the anchor bone
+(E).
 """
 
 from __future__ import annotations
