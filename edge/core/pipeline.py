@@ -188,14 +188,16 @@ class SensorPipeline:
         cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
         L, sigma = self.proportions.held(rows)
         delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
-        # the correction moves with the joints' states (a joint tracked, then inferred, is
-        # moved by the fit, then not): follow it with time constant FIT_TAU instead of jumping
+        # the correction of a joint the sensor did not track moves with the states around it
+        # (a neighbour tracked, then inferred, takes its share, then not): it follows the fit
+        # with time constant FIT_TAU instead of jumping
         age = now - self.fit_t[rows]
         keep = np.where(np.isfinite(age), np.exp(-np.maximum(age, 0.0) / FIT_TAU), 0.0)
-        delta = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
-        self.fit_x[rows] = delta
+        smooth = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
+        self.fit_x[rows] = smooth
         self.fit_t[rows] = now
-        return pos + delta
+        # a tracked joint (moved only when bone_fit allows) takes its correction at once
+        return pos + np.where(tracked[..., None], delta, smooth)
 
     def _limit(self, rows: npt.NDArray[np.intp], pos: Array, now: float) -> Array:
         """Show no joint moving faster than ``max_speed``: a larger step since the last tick
