@@ -118,7 +118,7 @@ class Pipeline:
     noise_inferred: float = _f(0.02, "measurement noise of an inferred joint, m (1 σ)", 1e-5, 1.0)
     noise_estimated: float = _f(0.06, "measurement noise of an estimated joint, m (1 σ)",
                                 1e-5, 1.0)
-    gate: float = _f(30.0, "edge: a measurement more than this many σ off the prediction counts "
+    gate: float = _f(12.0, "edge: a measurement more than this many σ off the prediction counts "
                      "as that much noisier (soft gate); 0 off", 0.0, 1000.0)
     max_predict: float = _f(0.1, "longest prediction past the newest frame, s", 0.0, 2.0)
     lead: float = _f(0.01, "edge: extra prediction ahead of the estimated capture time, s",
