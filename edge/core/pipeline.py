@@ -181,8 +181,12 @@ class SensorPipeline:
         cfg = self.cfg
         st = self.state[rows]
         tracked = (st == T) | (st == F)  # T or F: the sensor saw it
-        if cfg.bone_fit <= 0.0 and tracked.all() and not self.fit_x[rows].any():
-            return pos  # nothing the fit may move
+        if cfg.bone_fit <= 0.0 and tracked.all():
+            left = self.fit_x[rows]
+            if np.abs(left).max() < 1e-4:  # nothing the fit may move, nothing left to settle
+                if left.any():
+                    self.fit_x[rows] = 0.0
+                return pos
         w = np.where(tracked, var, np.maximum(var, cfg.noise_estimated**2))
         w = np.where(st == I, np.maximum(var, cfg.noise_inferred**2), w)
         cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
