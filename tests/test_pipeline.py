@@ -188,3 +188,32 @@ def test_clean_is_deterministic_and_sorted() -> None:
     a = [r.to_json() for r in clean.run(recs, config.Config())]
     b = [r.to_json() for r in clean.run(list(reversed(recs)), config.Config())]
     assert a == b and len(a) > 250
+
+
+def test_never_poisoned_by_what_it_is_given() -> None:
+    """Non-finite and absurd coordinates count as not tracked; a non-finite time is dropped;
+    a huge step of the sensor clock restarts the filters; the output stays finite."""
+    items = laban_frames()[:40]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    for k, (fr, arrival) in enumerate(items):
+        b = fr.bodies[0]
+        assert b.xyz is not None and b.state is not None
+        xyz = b.xyz.copy()
+        if k % 7 == 3:
+            xyz[5] = np.nan
+            xyz[9] = 1e308
+            xyz[13, 2] = -np.inf
+        pipe.push(frame.Frame(fr.seq, fr.t, (frame.Body("0", xyz, b.state),)), arrival)
+        out = pipe.tick(arrival + 0.005)
+        assert out is not None
+        for body in out.bodies:
+            assert body.xyz is not None and np.isfinite(body.xyz).all()
+            assert np.abs(body.xyz).max() < 10.0
+    last, arrival = items[-1]
+    assert pipe.push(frame.Frame(10_000, float("inf"), last.bodies), arrival + 0.03) == "time"
+    assert pipe.push(frame.Frame(10_001, 1e300, last.bodies), arrival + 0.06) is None
+    out = pipe.tick(arrival + 0.07)
+    assert out is not None and out.bodies[0].xyz is not None
+    raw = last.bodies[0].xyz
+    assert raw is not None
+    assert np.abs(out.bodies[0].xyz - raw).max() < 0.1  # restarted at the new frame
