@@ -158,12 +158,13 @@ class Config:
     http: Http = field(default_factory=Http)
 
 
-# ``edge tune --preset``: pipeline settings measured by ``edge eval`` (docs/quality.md).
-# responsive: −14 % error at display time, +70 % jitter (still half the Kinect SDK filter's on
-# the simulation, but above it on real recordings); smooth: −40 % jitter, +12 % error.
+# ``edge tune --preset``: pipeline settings measured by ``edge eval`` on real recordings sent at
+# 20 Hz and scored on the withheld frames (docs/quality.md), error ÷ sample-and-hold's:
+# default 0.87, jitter 1.02× Holt's; responsive (no speed limit): 0.87, worst recording 1.09
+# instead of 1.19, jitter 1.13× Holt's, and jumps where the sensor jumps; smooth (corrections
+# blended over 50 ms): jitter 0.53× Holt's, error 1.23.
 PRESETS: dict[str, dict[str, str]] = {
-    "responsive": {"pipeline.process_noise": "6", "pipeline.noise_tracked": "0.004",
-                   "pipeline.blend": "0.01"},
+    "responsive": {"pipeline.max_speed": "0"},
     "default": {},
     "smooth": {"pipeline.blend": "0.05"},
 }
