@@ -177,10 +177,11 @@ def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, ra
         k, b = np.nonzero(add)
         first[k, b, n[k, b].astype(np.intp)] = length[k, b]
         n = n + add
-        srt = np.sort(first, axis=-1)
-        mid = ((np.clip(n, 1.0, W) - 1.0) // 2).astype(np.intp)  # the lower median
-        med = np.take_along_axis(srt, mid[..., None], axis=-1)[..., 0]
-        L = np.where(early & (n > 0), med, L)
+        if len(k):  # only the bones that took a sample change their median
+            srt = np.sort(first[k, b], axis=-1)
+            mid = ((np.clip(n[k, b], 1.0, W) - 1.0) // 2).astype(np.intp)  # the lower median
+            L = L.copy()
+            L[k, b] = srt[np.arange(len(k)), mid]
         use = use & ~early
         if not use.any():
             return L, n
