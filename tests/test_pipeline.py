@@ -57,13 +57,25 @@ def _bone_cv(frames: list[frame.Frame]) -> float:
     return float(np.mean(lengths.std(axis=0) / lengths.mean(axis=0)))
 
 
-def test_edge_holds_bone_lengths_far_tighter_than_the_input() -> None:
+def test_edge_holds_bone_lengths_far_tighter_than_the_input_when_the_fit_may() -> None:
+    # bone_fit lets the length fit move tracked joints (by up to that many σ of their noise)
     items = laban_frames()
-    out = run_grid(SensorPipeline(config.Pipeline(), TOPO), items)
+    cfg = dataclasses.replace(config.Pipeline(), bone_fit=100.0)
+    out = run_grid(SensorPipeline(cfg, TOPO), items)
     raw_cv = _bone_cv([f for f, _ in items])
     out_cv = _bone_cv([o for _, o in out[30:]])
     assert out_cv < 0.015
     assert out_cv < raw_cv / 3
+
+
+def test_by_default_tracked_joints_keep_the_sensors_proportions() -> None:
+    # the default fit moves only joints the sensor did not track: bones between tracked
+    # joints vary as the sensor's do (issue 12: tracked joints stay at their measurements)
+    items = laban_frames()
+    out = run_grid(SensorPipeline(config.Pipeline(), TOPO), items)
+    raw_cv = _bone_cv([f for f, _ in items])
+    out_cv = _bone_cv([o for _, o in out[30:]])
+    assert 0.5 * raw_cv < out_cv < 1.25 * raw_cv
 
 
 def test_body_times_out_as_lost_once_then_returns() -> None:
@@ -176,3 +188,32 @@ def test_clean_is_deterministic_and_sorted() -> None:
     a = [r.to_json() for r in clean.run(recs, config.Config())]
     b = [r.to_json() for r in clean.run(list(reversed(recs)), config.Config())]
     assert a == b and len(a) > 250
+
+
+def test_never_poisoned_by_what_it_is_given() -> None:
+    """Non-finite and absurd coordinates count as not tracked; a non-finite time is dropped;
+    a huge step of the sensor clock restarts the filters; the output stays finite."""
+    items = laban_frames()[:40]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    for k, (fr, arrival) in enumerate(items):
+        b = fr.bodies[0]
+        assert b.xyz is not None and b.state is not None
+        xyz = b.xyz.copy()
+        if k % 7 == 3:
+            xyz[5] = np.nan
+            xyz[9] = 1e308
+            xyz[13, 2] = -np.inf
+        pipe.push(frame.Frame(fr.seq, fr.t, (frame.Body("0", xyz, b.state),)), arrival)
+        out = pipe.tick(arrival + 0.005)
+        assert out is not None
+        for body in out.bodies:
+            assert body.xyz is not None and np.isfinite(body.xyz).all()
+            assert np.abs(body.xyz).max() < 10.0
+    last, arrival = items[-1]
+    assert pipe.push(frame.Frame(10_000, float("inf"), last.bodies), arrival + 0.03) == "time"
+    assert pipe.push(frame.Frame(10_001, 1e300, last.bodies), arrival + 0.06) is None
+    out = pipe.tick(arrival + 0.07)
+    assert out is not None and out.bodies[0].xyz is not None
+    raw = last.bodies[0].xyz
+    assert raw is not None
+    assert np.abs(out.bodies[0].xyz - raw).max() < 0.1  # restarted at the new frame

@@ -30,6 +30,7 @@ from edge.eval import baselines, bvh, metrics, simulate
 
 if TYPE_CHECKING:
     from edge.eval import suite
+    from edge.eval.withheld import RealResult
 
 Array = npt.NDArray[np.float64]
 
@@ -162,6 +163,7 @@ class Evaluation:
     outputs: dict[str, list[Record]] = dataclasses.field(default_factory=dict)
     example: Clip | None = None
     cost: dict[str, float] = dataclasses.field(default_factory=dict)
+    withheld: RealResult | None = None  # the judge on real data (edge.eval.withheld)
     family: suite.Result | None = None
     multi: str = ""  # the several-sensors section (edge.eval.fusion), Markdown
 
@@ -266,6 +268,11 @@ def table(rows: dict[str, dict[str, float]], columns: tuple[tuple[str, str], ...
 def render(ev: Evaluation) -> str:
     """The whole report as Markdown text."""
     parts = []
+    if ev.withheld is not None and ev.withheld.table:
+        from edge.eval import withheld
+
+        parts.append("### Real Kinect v2 recordings: error at display time on the withheld "
+                     "frames\n\n" + withheld.render(ev.withheld))
     for set_name, rows in ev.sets.items():
         names = [c.split(": ", 1)[1] for c in ev.clips if c.startswith(set_name + ":")]
         parts.append(f"### Simulated Kinect, {set_name} set ({'; '.join(names)})\n\n"
@@ -306,6 +313,12 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
     specs = {k: v for k, v in specs.items() if v}
     ev = evaluate(specs, cfg, log)
     if real:
+        from edge.eval import withheld
+
+        caps = withheld.captures(data)
+        if caps:
+            log(f"  withheld frames of {len(caps)} real recordings")
+            ev.withheld = withheld.evaluate(caps, cfg, log=log)
         recordings = real_recordings(data)
         if recordings:
             log(f"  real recordings: {len(recordings)}")
