@@ -17,6 +17,7 @@ still publish its offline status, then the broker.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import threading
@@ -58,6 +59,8 @@ class DaemonThread:
                 self.current.run()
             except Exception:  # a daemon bug must not take the broker down with it
                 log.exception("the correction daemon failed; restarting it")
+                with contextlib.suppress(Exception):  # its connection goes with it
+                    self.current.client.disconnect()
                 self.stop.wait(self.backoff.next())
             else:
                 return
