@@ -31,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from edge import config, importers, sensor
+from edge import config, importers
 from edge.core import frame, pipeline, topology
+from edge.sensors import standin
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = "2464c1e"  # the code issue 14 started from
@@ -137,7 +138,7 @@ def side_by_side(then: dict[int, tuple[Callable[[], object], ...]],
 
 def recording(path: Path, bodies: int, seconds: float) -> int:
     """A stand-in recording: ``bodies`` people at 30 Hz, arrivals 20–30 ms after capture."""
-    stand_in, rng = sensor.StandIn(bodies), random.Random(0)
+    stand_in, rng = standin.StandIn(bodies), random.Random(0)
     n = int(seconds * 30)
     with path.open("w") as f:
         for k in range(n):

@@ -16,8 +16,9 @@ from pathlib import Path
 import pytest
 from conftest import BACKENDS, PahoClient, free_port
 
-from edge import config, mqtt, sensor
+from edge import config, mqtt
 from edge.core import frame
+from edge.sensors import standin
 from edge.supervise import wait_port
 
 PASSWORD = "sensor-password-1"
@@ -58,7 +59,7 @@ def _corrected_flow(port: int, log: Path) -> None:
     try:
         reader.subscribe("skeleton/corrected/k1")
         reader.subscribe("edge/status")
-        stand_in = sensor.StandIn(2)
+        stand_in = standin.StandIn(2)
         got: list[frame.Frame] = []
         online = False
         deadline = time.monotonic() + 20

@@ -27,9 +27,10 @@ from conftest import BACKENDS, HOST, MOSQUITTO, PahoClient, free_port
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge import accounts, ask, config, sensor, supervise, users
+from edge import accounts, ask, config, supervise, users
 from edge.cli import cli
 from edge.core import frame
+from edge.sensors import standin
 
 BENCH_PASSWORD = "bench-password"
 
@@ -159,7 +160,7 @@ def test_edge_run_default_is_secure_and_finds_its_own_accounts(backend: str,
         admin = app.client(name, password)
         admin.subscribe("edge/control/reply/#")
         anon = app.client()
-        intruder = sensor.StandIn(1)
+        intruder = standin.StandIn(1)
         for k in range(15):
             anon.publish("skeleton/raw/intruder", frame.serialize(intruder.frame_at(k / 30)))
             time.sleep(1 / 30)
@@ -246,7 +247,7 @@ class Feed:
                  seconds: float = 120.0) -> None:
         self.client = app.client(name, password)
         self.topic = f"skeleton/raw/{name}"
-        self.stand_in = sensor.StandIn(2)
+        self.stand_in = standin.StandIn(2)
         self.lock = threading.Lock()
         self.start = time.monotonic()
         self.stopped = threading.Event()
