@@ -9,8 +9,7 @@ the Mosquitto backend reads the same hashes from a generated ``password_file`` a
 plugin verifies them with ``hashlib``. Roles:
 
 - anonymous (no account): read ``skeleton/corrected/#``, ``skeleton/raw/+``, ``skeleton/rig/#``,
-  ``edge/info``, ``edge/status``, ``edge/calibration``, ``edge/bridges/#``; publish
-  nothing;
+  ``edge/info``, ``edge/status``, ``edge/calibration``; publish nothing;
 - ``sensor``: that, and publish ``skeleton/raw/<its sensor>``;
 - ``bridge``: that, and publish its own status on ``edge/bridges/<its name>``;
 - ``daemon`` (edge's own account, made by the appliance: ``edge.accounts``): read raw frames,
@@ -44,7 +43,7 @@ _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 INTERNAL = "_edge-"  # names edge keeps for its own accounts (edge.accounts), never a site's
 
 READ_ALL = ("skeleton/corrected/#", "skeleton/raw/+", "skeleton/rig/#", "edge/info",
-            "edge/status", "edge/calibration", "edge/bridges/#")
+            "edge/status", "edge/calibration")
 BROKER = ("edge/broker", "$SYS/broker/#")  # the broker's own counters and client count
 RULES: dict[str | None, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # role: (may read, may write); "{sensor}" is the account's sensor, "{name}" its name

@@ -179,7 +179,7 @@ def server_side_state(broker_port: int, client_port: int) -> str | None:
 
 PASSWORD = "edge-test-password"  # every fixture account's
 TESTER = "tester"  # role daemon: reads and writes edge/# (the ``topic`` fixture is under it)
-SENSORS = ("k1", "k2", "k3", "k4", "a", "kinect", "bench", "fuzz")  # each: sensor for itself
+SENSORS = ("k1", "k2", "k3", "k4", "a", "b", "kinect", "bench", "fuzz")  # each: sensor for itself
 _USERS: list[str] = []
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import BACKENDS, BrokerProcess, PahoClient
+from conftest import BACKENDS, PASSWORD, BrokerProcess, PahoClient
 from paho.mqtt import client as paho
 from paho.mqtt.enums import CallbackAPIVersion
 from test_daemon import collect, start_daemon, wait_for
@@ -352,8 +352,10 @@ def test_simulated_walk_side_on_targets() -> None:
 
 
 # -- live -------------------------------------------------------------------------------------
-def publish_scene(client: PahoClient, records: list[Record], seconds: float) -> None:
-    """Publish records at their arrival times (shifted to now) for at most ``seconds``."""
+def publish_scene(clients: dict[str, PahoClient], records: list[Record], seconds: float
+                  ) -> None:
+    """Publish records at their arrival times (shifted to now) for at most ``seconds``, each
+    with its sensor's account (``clients`` by sensor name)."""
     start = time.monotonic()
     t0 = records[0].t
     for rec in records:
@@ -362,7 +364,7 @@ def publish_scene(client: PahoClient, records: list[Record], seconds: float) -> 
             break
         if wait > 0:
             time.sleep(wait)
-        client.publish(rec.topic, rec.payload)
+        clients[rec.topic.rpartition("/")[2]].publish(rec.topic, rec.payload)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -372,8 +374,7 @@ def test_live_two_sensors_give_a_fused_stream(backend: str,
                                               tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("EDGE_STATE_DIR", str(tmp_path / "state"))
-    # an open broker whatever this machine's /etc/edge holds
-    broker = broker_factory(backend, users_file=str(tmp_path / "no-users"))
+    broker = broker_factory(backend)  # the fixture's accounts: sensors a and b, admin
     d = start_daemon(broker, tmp_path, '[fusion]\nreference = "a"\n')
     t, xyz, st = clip(20.0)
     recs = sorted(stream("a", t, xyz, st, seed=19)
@@ -383,10 +384,11 @@ def test_live_two_sensors_give_a_fused_stream(backend: str,
     sub.subscribe("skeleton/corrected/fused")
     cal_sub = mqtt_client(broker)
     cal_sub.subscribe("edge/calibration")
-    pub = mqtt_client(broker)
-    th = threading.Thread(target=publish_scene, args=(pub, recs, 19.0), daemon=True)
+    pubs = {s: mqtt_client(broker, user=s) for s in ("a", "b")}
+    th = threading.Thread(target=publish_scene, args=(pubs, recs, 19.0), daemon=True)
     th.start()
-    hp = ["--host", broker.host, "--port", str(broker.port)]
+    hp = ["--host", broker.host, "--port", str(broker.port), "--user", "admin",
+          "--password", PASSWORD]
     try:
         try:
             wait_for(sub, "skeleton/corrected/fused", timeout=20.0)

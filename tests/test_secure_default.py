@@ -183,7 +183,7 @@ def test_edge_run_default_is_secure_and_finds_its_own_accounts(backend: str,
         r = runner.invoke(cli, ["--config", str(cfg), "tune", "--show", "--host", HOST,
                                 "--port", str(app.port)], env=env)
         assert r.exit_code == 0, r.output
-        assert "process_noise = 1.0" in r.output
+        assert f"process_noise = {config.Pipeline().process_noise}" in r.output
         # …and say what to do when they cannot read it
         r = runner.invoke(cli, ["--config", str(cfg), "tune", "--show", "--host", HOST,
                                 "--port", str(app.port)],

@@ -117,7 +117,12 @@ def test_edge_clean_accepts_the_webcam_frames(
         assert kept > 0.9, name
     arm = [_bone(f.bodies[0].xyz, "ShoulderRight", "ElbowRight") for f in tracked
            if f.bodies[0].xyz is not None]
-    assert 0.15 < np.median(arm) < 0.4 and np.std(arm[30:]) < 0.01  # bones held steady
+    seen = [_bone(bodies[0].xyz, "ShoulderRight", "ElbowRight") for _, bodies in estimated
+            if bodies and bodies[0].xyz is not None]
+    assert 0.15 < np.median(arm) < 0.4
+    # the estimator keeps a sensor's proportions on tracked joints (bone_fit = 0, docs/quality.md):
+    # the arm stays about as steady as the camera saw it (60 Hz prediction between its frames)
+    assert np.std(arm[30:]) <= 1.25 * np.std(seen[10:]), (np.std(arm[30:]), np.std(seen[10:]))
 
 
 def test_no_model_is_fetched_at_run_time(monkeypatch: pytest.MonkeyPatch, video: Path) -> None:
@@ -201,7 +206,7 @@ def test_webcam_command_to_edge_run_at_60_hz(tmp_path: Path, video: Path,
         deadline = time.monotonic() + 20
         while not mqtt_handshake("127.0.0.1", port) and time.monotonic() < deadline:
             time.sleep(0.1)
-        sub = mqtt_client(_Run("127.0.0.1", port))  # anonymous: may read the corrected stream
+        sub = mqtt_client(_Run("127.0.0.1", port), user=None)  # anonymous reads
         sub.subscribe("skeleton/corrected/bench")
         proc = _command(_Run("127.0.0.1", port), video)
         got = list(_while_running(sub, proc, "skeleton/corrected/bench"))

@@ -143,8 +143,11 @@ def eval_(ctx: click.Context, bvh_files: tuple[str, ...], out_dir: str, quick: b
     try:
         ev = report.run_report(Path(out_dir), [Path(p) for p in bvh_files], quick=quick,
                                cfg=cfg, data=data, log=lambda s: click.echo(s, err=True),
-                               plots=not no_plots, family=not no_family,
-                               jobs=jobs)
+                               family=not no_family, jobs=jobs)
+        if not no_plots and ev.example is not None:
+            from edge.eval import plots
+
+            plots.write_all(ev, Path(out_dir))
     except (EdgeError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     if not ev.sets and not ev.real:

@@ -300,9 +300,10 @@ def render(ev: Evaluation) -> str:
 
 def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
                cfg: config.Config | None = None, data: Path | None = None,
-               log: Callable[[str], None] = _quiet, plots: bool = True,
+               log: Callable[[str], None] = _quiet,
                real: bool = True, family: bool = True, jobs: int = 1) -> Evaluation:
-    """Evaluate, write ``report.md`` and the PNGs into ``out``, and return the results.
+    """Evaluate, write ``report.md`` into ``out``, and return the results (the PNGs are
+    ``edge.eval.plots.write_all``'s, which reads these results).
     ``family``: also score every method over the simulator family (``edge.eval.suite``) and,
     unless ``quick``, each sensor of the multi-sensor scenes; on ``jobs`` processes."""
     cfg = cfg or config.Config()
@@ -339,8 +340,4 @@ def run_report(out: Path, bvh_files: list[Path], quick: bool = False,
     ev.multi = fusion_eval.run(data, cfg, quick, log)  # several sensors (docs/fusion.md)
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.md").write_text(render(ev))
-    if plots and ev.example is not None:
-        from edge.eval import plots as plotting
-
-        plotting.write_all(ev, out)
     return ev
