@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from edge import config
-from edge.eval import report, withheld
+from edge.eval import methods, withheld
 
 DATA = Path(__file__).parent / "data"
 BUNDLED = Path(__file__).parents[1] / "edge" / "data"
 
 
 def _judge(path: Path, rate: float) -> dict[str, dict[str, float]]:
-    run = report.runners(config.Config())
+    run = methods.runners(config.Config())
     cap = withheld.load(path)
     return withheld.judge(cap, rate, {m: run[m] for m in ("hold", "edge")}, references=False)
 

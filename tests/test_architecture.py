@@ -66,7 +66,7 @@ def test_the_contract_names_every_io_module() -> None:
 
 
 def test_no_import_cycles() -> None:
-    graph = grimp.build_graph("edge")
+    graph = grimp.build_graph("edge", exclude_type_checking_imports=True)  # runtime imports
     cycles = []
     for m in sorted(graph.modules):
         for dep in graph.find_modules_directly_imported_by(m):

@@ -14,7 +14,7 @@ from edge import config
 from edge.cli import cli
 from edge.core import clean, frame, topology
 from edge.core.pipeline import SensorPipeline
-from edge.eval import baselines, bvh, metrics, report, simulate
+from edge.eval import baselines, bvh, methods, metrics, report, simulate
 
 EXCERPT = Path(__file__).parents[1] / "edge" / "data" / "cmu_01_01_8s.bvh.gz"
 SHARED = report.shared_data()
@@ -237,7 +237,7 @@ def test_report_renders_tables(tmp_path: Path) -> None:
     ev = report.evaluate(specs, config.Config())
     text = report.render(ev)
     assert "| edge |" in text and "| holt |" in text and "| edge --smooth |" in text
-    assert set(ev.sets["tuning"]) == set(report.METHODS)
+    assert set(ev.sets["tuning"]) == set(methods.METHODS)
 
 
 def test_eval_command_quick_without_shared_data(tmp_path: Path,

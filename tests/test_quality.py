@@ -18,7 +18,7 @@ import pytest
 
 from edge import config
 from edge.core import frame
-from edge.eval import metrics, report, simulate
+from edge.eval import methods, metrics, report, simulate
 
 EXCERPT = Path(__file__).parents[1] / "edge" / "data" / "cmu_01_01_8s.bvh.gz"
 BASELINES = ("hold", "holt", "1euro", "paper")
@@ -30,7 +30,7 @@ def results(seed: int, azimuth: float) -> dict[str, dict[str, float]]:
     spec = report.ClipSpec(EXCERPT, seed, simulate.Scene(azimuth=azimuth, turn=60.0,
                                                          turn_period=7.0, turn_phase=0.5))
     clip = report.simulate_clip(spec)
-    run = report.runners(config.Config())
+    run = methods.runners(config.Config())
     return {m: metrics.with_truth(metrics.track(run[m](clip.records)), clip.truth)
             for m in (*BASELINES, "edge")}
 
@@ -68,7 +68,7 @@ def test_steady_60_hz_and_no_bad_frames(seed: int, azimuth: float) -> None:
 
 
 def _real(recordings: list[tuple[str, list]]) -> None:  # type: ignore[type-arg]
-    run = report.runners(config.Config())
+    run = methods.runners(config.Config())
     for name, recs in recordings:
         body = frame.parse(recs[0].payload).bodies[0].id
         edge = metrics.stream(metrics.track(run["edge"](recs), body=body))

@@ -13,7 +13,8 @@ import numpy.typing as npt
 from edge.core import frame, topology
 from edge.core.frame import E, F, I, N, T
 from edge.eval import metrics
-from edge.eval.report import METHODS, Clip, Evaluation
+from edge.eval.methods import METHODS
+from edge.eval.report import Clip, Evaluation
 
 Array = npt.NDArray[np.float64]
 

@@ -23,10 +23,11 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config, importers
-from edge.core import clean, frame, offline, topology
+from edge.core import frame, topology
 from edge.core.pipeline import SensorPipeline
 from edge.core.recording import Record
-from edge.eval import baselines, bvh, metrics, simulate
+from edge.eval import bvh, metrics, simulate
+from edge.eval.methods import METHODS, mean_rows, runners
 
 if TYPE_CHECKING:
     from edge.eval import suite
@@ -34,7 +35,6 @@ if TYPE_CHECKING:
 
 Array = npt.NDArray[np.float64]
 
-METHODS = ("hold", "holt", "1euro", "paper", "edge", "edge --smooth")
 TRUTH_COLUMNS = (
     ("err_mm", "error mm"), ("p95_mm", "p95 mm"), ("tracked_mm", "tracked mm"),
     ("hidden_mm", "hidden mm"), ("inferred_mm", "inferred mm"),
@@ -117,39 +117,6 @@ def simulate_clip(spec: ClipSpec) -> Clip:
                                                      a + round(spec.duration / motion.dt))
     records, truth = simulate.simulate(world[a:b], motion.dt, spec.seed, spec.scene)
     return Clip(spec, records, truth)
-
-
-def runners(cfg: config.Config) -> dict[str, Callable[[list[Record]], list[Record]]]:
-    """Each method as records in → corrected records out, on the 60 Hz grid."""
-    paper = config.with_overrides(cfg, {"pipeline.method": "paper"})
-    edge = config.with_overrides(cfg, {"pipeline.method": "edge"})
-    make = baselines.makers(cfg)
-
-    def base(name: str) -> Callable[[list[Record]], list[Record]]:
-        return lambda recs: list(baselines.run(recs, cfg, make[name]))
-
-    return {
-        "hold": base("hold"),
-        "holt": base("holt"),
-        "1euro": base("1euro"),
-        "paper": lambda recs: list(clean.run(recs, paper)),
-        "edge": lambda recs: list(clean.run(recs, edge)),
-        "edge --smooth": lambda recs: offline.smooth_records(list(clean.run(recs, edge)), edge),
-    }
-
-
-def mean_rows(rows: list[dict[str, float]]) -> dict[str, float]:
-    """Average metric dictionaries (max for the worst-case columns)."""
-    out = {}
-    for key in rows[0]:
-        vals = [r[key] for r in rows if math.isfinite(r[key])]
-        if not vals:
-            out[key] = float("nan")
-        elif key in ("max_gap_ms", "bad", "bone_worst_pct"):
-            out[key] = float(np.max(vals)) if key != "bone_worst_pct" else float(np.mean(vals))
-        else:
-            out[key] = float(np.mean(vals))
-    return out
 
 
 @dataclass

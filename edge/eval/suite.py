@@ -1,6 +1,6 @@
 """Every method over the simulator family: per setting, the family's mean and its worst case.
 
-For each setting of ``edge.eval.family`` every method of ``edge.eval.report.METHODS`` runs on the
+For each setting of ``edge.eval.family`` every method of ``edge.eval.METHODS`` runs on the
 same raw records on the same 60 Hz grid, and its output is scored against the truth at display
 time (``metrics.with_truth``): error over all joints, over the joints the sensor tracked and over
 the hidden ones (inferred or not tracked in its newest capture), jitter (mm/frame² at 60 Hz),
@@ -31,7 +31,8 @@ from typing import Any, TypeVar
 import numpy as np
 
 from edge import config
-from edge.eval import family, metrics, multi, report
+from edge.eval import family, metrics, multi
+from edge.eval.methods import METHODS, mean_rows, runners
 
 _R = TypeVar("_R")
 BASELINES = ("hold", "holt", "1euro", "paper")
@@ -72,10 +73,10 @@ def add_ratios(row: dict[str, dict[str, float]]) -> None:
                                                                                   float("nan")))
 
 
-def score(scene: family.Scene, cfg: config.Config, methods: Sequence[str] = report.METHODS
+def score(scene: family.Scene, cfg: config.Config, methods: Sequence[str] = METHODS
           ) -> dict[str, dict[str, float]]:
     """Run ``methods`` on one scene and score them against its truth, with the ratios."""
-    run = report.runners(cfg)
+    run = runners(cfg)
     row = {m: metrics.with_truth(metrics.track(run[m](scene.records)), scene.truth,
                                  cfg.pipeline.rate) for m in methods}
     add_ratios(row)
@@ -106,7 +107,7 @@ def _map(fn: Callable[..., _R], items: Sequence[Any], cfg: config.Config,
 
 
 def evaluate(settings: Sequence[family.Setting], cfg: config.Config | None = None,
-             methods: Sequence[str] = report.METHODS,
+             methods: Sequence[str] = METHODS,
              log: Callable[[str], None] = _quiet, jobs: int = 1) -> Result:
     """Simulate every setting and score every method on it (on ``jobs`` processes; the
     results do not depend on it)."""
@@ -120,11 +121,11 @@ def evaluate(settings: Sequence[family.Setting], cfg: config.Config | None = Non
 
 
 def score_multi(scene: multi.MultiScene, cfg: config.Config,
-                methods: Sequence[str] = report.METHODS) -> dict[str, dict[str, dict[str, float]]]:
+                methods: Sequence[str] = METHODS) -> dict[str, dict[str, dict[str, float]]]:
     """Each sensor's single-sensor output (``skeleton/corrected/<sensor>``) of every method
     on a multi-sensor scene, scored per person against the truth in that sensor's own camera
     space (``multi.person_track``), averaged over the people: what fusion has to beat."""
-    run = report.runners(cfg)
+    run = runners(cfg)
     outs = {m: run[m](scene.records) for m in methods}
     table: dict[str, dict[str, dict[str, float]]] = {}
     for sensor in scene.sensors:
@@ -140,7 +141,7 @@ def score_multi(scene: multi.MultiScene, cfg: config.Config,
                     r["id_switches"] = float(switches)
                     r["coverage"] = len(tr.tau) / (cfg.pipeline.rate * scene.setting.duration)
                     rows.append(r)
-            table[sensor][m] = report.mean_rows(rows) if rows else {}
+            table[sensor][m] = mean_rows(rows) if rows else {}
     return table
 
 
@@ -150,7 +151,7 @@ def _one_multi(s: multi.MultiSetting, cfg: config.Config, methods: Sequence[str]
 
 
 def evaluate_multi(scenes: Sequence[multi.MultiSetting], cfg: config.Config | None = None,
-                   res: Result | None = None, methods: Sequence[str] = report.METHODS,
+                   res: Result | None = None, methods: Sequence[str] = METHODS,
                    log: Callable[[str], None] = _quiet, jobs: int = 1) -> Result:
     """``score_multi`` over multi-sensor scenes, into ``res`` (a new Result by default)."""
     cfg = cfg or config.Config()

@@ -4,7 +4,7 @@ A real Kinect v2 recording (30 Hz capture) has no ground truth, but it has more 
 paper's link sends. ``thin`` sends it as the link does: at each instant of a ``rate`` Hz clock
 the newest captured frame (at 20 Hz one captured frame in three is never sent; at 15 Hz every
 other one), each arriving 10–25 ms after its capture (seeded). Every method runs on the sent
-frames only, ticking at 60 Hz (``edge.eval.report.runners``). At each *withheld* frame's capture
+frames only, ticking at 60 Hz (``edge.eval.runners``). At each *withheld* frame's capture
 time τ (arrival clock = capture clock) the method's output is read, interpolated linearly
 between its two outputs around τ, and compared with the withheld frame over the joints that
 frame has Tracked. Scoring against the sent frames would reward copying their noise.
@@ -39,7 +39,8 @@ from edge import config, importers
 from edge.core import frame, topology
 from edge.core.frame import T
 from edge.core.recording import Record
-from edge.eval import metrics, report
+from edge.eval import metrics
+from edge.eval.methods import runners
 
 Array = npt.NDArray[np.float64]
 
@@ -286,7 +287,7 @@ def evaluate(caps: list[Capture], cfg: config.Config, rates: Iterable[float] = R
              log: Callable[[str], None] = lambda _m: None,
              methods: Iterable[str] | None = None) -> RealResult:
     """The judge over every recording and rate."""
-    run = report.runners(cfg)
+    run = runners(cfg)
     if methods is not None:
         run = {m: run[m] for m in methods}
     res = RealResult()
