@@ -33,7 +33,7 @@ from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
 
-log = logging.getLogger("edge.core.correct")
+log = logging.getLogger("edge.correct")
 
 INFO_TOPIC = "edge/info"
 STATUS_TOPIC = "edge/status"
