@@ -142,6 +142,18 @@ class Http:
 
 
 @dataclass(frozen=True)
+class Rig:
+    """Bone rotations (RIG/1, docs/rig.md) published beside every corrected stream."""
+
+    enabled: bool = _f(True, "publish <prefix>/<sensor> for every corrected stream")
+    prefix: str = _f("skeleton/rig", "rig frames go out on <prefix>/<sensor>")
+    max_twist_speed: float = _f(20.0, "no bone twists faster than this about its own axis, "
+                                "rad/s (no flips)", 0.1, 1000.0)
+    twist_smoothing: float = _f(0.03, "time constant of the low-pass on the twist cues (thumb, "
+                                "elbow and knee planes), s; 0 off", 0.0, 10.0)
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; one instance is passed down, never a global."""
 
@@ -150,6 +162,7 @@ class Config:
     daemon: Daemon = field(default_factory=Daemon)
     pipeline: Pipeline = field(default_factory=Pipeline)
     http: Http = field(default_factory=Http)
+    rig: Rig = field(default_factory=Rig)
 
 
 # ``edge tune --preset``: pipeline settings measured by ``edge eval`` (docs/quality.md).

@@ -26,7 +26,7 @@ import numpy as np
 import paho.mqtt.client as paho
 
 from edge import FORMAT, __version__, config, mqtt, service
-from edge.core import frame, topology
+from edge.core import frame, rig, rigframe, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
 
@@ -64,6 +64,7 @@ class Sensor:
     unsent: float | None = None  # arrival of the newest frame not yet in an output frame
     rates: tuple[float, float] = (0.0, 0.0)
     counted: tuple[int, int] = (0, 0)
+    rigger: rig.Rig | None = None  # bone rotations of this stream (cfg.rig, docs/rig.md)
 
 
 @dataclass
@@ -254,6 +255,7 @@ class Daemon:
                 "raw": f"{dc.raw_prefix}/+",
                 "corrected": f"{dc.corrected_prefix}/+",
                 "raw_mirror": f"{dc.corrected_prefix}/+/raw",
+                "rig": f"{cfg.rig.prefix}/+" if cfg.rig.enabled else "",
                 "status": STATUS_TOPIC,
                 "control": CONTROL_TOPIC,
                 "info": INFO_TOPIC,
@@ -325,10 +327,27 @@ class Daemon:
                 continue
             if self.connected:
                 self.client.publish(f"{prefix}/{name}", frame.serialize(out), qos=0)
+            self._publish_rig(name, s, out, now)
             s.frames_out += 1
             if s.unsent is not None:
                 self.latency.append(now - s.unsent)
                 s.unsent = None
+
+    def _publish_rig(self, name: str, s: Sensor, out: frame.Frame, now: float) -> None:
+        """The bone rotations of a corrected frame on ``<rig.prefix>/<sensor>`` (RIG/1)."""
+        rc = self.cfg.rig
+        if not rc.enabled:
+            return
+        if s.rigger is None:
+            s.rigger = rig.Rig(out.topology, rc.max_twist_speed, rc.twist_smoothing)
+        try:
+            rf = s.rigger.update(out)
+        except Exception as exc:  # a rig bug must not take the corrected stream down
+            log.exception("rig error on a frame of %s", name, extra={"sensor": name})
+            self.drops.add("rig_error", name, repr(exc), now)
+            return
+        if rf is not None and self.connected:
+            self.client.publish(f"{rc.prefix}/{name}", rigframe.serialize(rf), qos=0)
 
     def _connect(self) -> None:
         m = self.cfg.mqtt

@@ -8,13 +8,14 @@ The users file (``broker.users_file``, default ``/etc/edge/users``) has one line
 the Mosquitto backend reads the same hashes from a generated ``password_file`` and the amqtt
 plugin verifies them with ``hashlib``. Roles:
 
-- anonymous (no account): read ``skeleton/corrected/#``, ``edge/info``, ``edge/status``;
+- anonymous (no account): read ``skeleton/corrected/#``, ``skeleton/rig/#``, ``edge/info``,
+  ``edge/status``, ``edge/bridges/#``;
 - ``sensor``: that, and publish ``skeleton/raw/<its sensor>``;
 - ``daemon`` (edge's own account): read raw frames, control requests and the broker's
-  counters (``edge/broker``, ``$SYS/broker/#``), publish corrected frames, info, status and
-  control replies;
-- ``admin``: what anonymous may, read the broker's counters, publish ``edge/control`` and read
-  its replies.
+  counters (``edge/broker``, ``$SYS/broker/#``), publish corrected and rig frames, info,
+  status, control replies and bridge entries (``edge/bridges/#``);
+- ``admin``: what anonymous may, read the broker's counters, publish ``edge/control`` and
+  ``edge/bridges/#`` (an ``edge osc`` bridge's status) and read the control replies.
 
 A subscription is allowed only when every topic it could match is readable (``within``), so an
 anonymous ``#`` is refused instead of silently leaking raw frames or control replies.
@@ -38,15 +39,17 @@ ROLES = ("sensor", "daemon", "admin")
 ITERATIONS = 20_000  # PBKDF2-SHA512; ~10 ms per check here, once per CONNECT
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 
-READ_ALL = ("skeleton/corrected/#", "edge/info", "edge/status")
+READ_ALL = ("skeleton/corrected/#", "skeleton/rig/#", "edge/info", "edge/status",
+            "edge/bridges/#")
 BROKER = ("edge/broker", "$SYS/broker/#")  # the broker's own counters and client count
 RULES: dict[str | None, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # role: (may read, may write); "{sensor}" is the account's sensor
     None: (READ_ALL, ()),
     "sensor": (READ_ALL, ("skeleton/raw/{sensor}",)),
     "daemon": ((*READ_ALL, *BROKER, "skeleton/raw/+", "edge/control"),
-               ("skeleton/corrected/#", "edge/info", "edge/status", "edge/control/reply/#")),
-    "admin": ((*READ_ALL, *BROKER, "edge/control/reply/#"), ("edge/control",)),
+               ("skeleton/corrected/#", "skeleton/rig/#", "edge/info", "edge/status",
+                "edge/control/reply/#", "edge/bridges/#")),
+    "admin": ((*READ_ALL, *BROKER, "edge/control/reply/#"), ("edge/control", "edge/bridges/#")),
 }
 
 

@@ -1,0 +1,179 @@
+"""RIG/1: one text message per corrected frame, the humanoid rig of all its bodies (docs/rig.md).
+
+::
+
+    RIG/1 seq=<int> t=<float s>[ key=value ...]
+    body <id>[ lost]
+    <Bone> <qw> <qx> <qy> <qz> <length> <state>[ <ox> <oy> <oz>]
+    ...
+
+Every bone of ``rig.NAMES`` appears once per tracked body, in any order. ``q`` is the bone's
+rotation relative to its parent (Hips: to the camera frame), ``length`` the head → tail
+distance (m), ``state`` the worst joint state of the bone (T, F, I, E). The bones whose head is
+not their parent's tail (Hips, LeftShoulder, RightShoulder, LeftUpperLeg, RightUpperLeg) carry
+the head's offset in the parent's frame (m); the Hips' offset is the hips' position.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from edge.core import frame, rig
+from edge.errors import FrameError
+
+MAGIC = "RIG/1"
+NORM_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted; the parser renormalises
+
+_INDEX = {n: i for i, n in enumerate(rig.NAMES)}
+
+
+def _num(text: str, lineno: int, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise FrameError(f"line {lineno}: bad number {text!r} for {what}", "bad_number") from None
+    if not math.isfinite(value):
+        raise FrameError(f"line {lineno}: {what} is {text}, not finite", "not_finite")
+    return value
+
+
+def _header(line: str) -> tuple[int, float, dict[str, str]]:
+    words = line.split()
+    if not words or words[0] != MAGIC:
+        raise FrameError(f"line 1: missing header, expected {MAGIC!r}, got {line[:40]!r}",
+                         "header")
+    keys: dict[str, str] = {}
+    for word in words[1:]:
+        key, sep, value = word.partition("=")
+        if not sep or not key or key in keys:
+            raise FrameError(f"line 1: bad or repeated header item {word!r}", "header")
+        keys[key] = value
+    if "seq" not in keys or "t" not in keys:
+        raise FrameError("line 1: header needs seq=<int> and t=<seconds>", "header")
+    try:
+        seq = int(keys.pop("seq"))
+    except ValueError:
+        raise FrameError("line 1: seq is not an integer", "bad_number") from None
+    return seq, _num(keys.pop("t"), 1, "t"), keys
+
+
+class _Block:
+    """One tracked body being parsed."""
+
+    def __init__(self, body_id: str) -> None:
+        n = len(rig.NAMES)
+        self.id = body_id
+        self.rot = np.zeros((n, 4))
+        self.length = np.zeros(n)
+        self.offset = np.zeros((n, 3))
+        self.state = np.zeros(n, dtype=np.int8)
+        self.seen: set[int] = set()
+
+    def line(self, words: list[str], lineno: int, tab: rig.Table) -> None:
+        b = _INDEX.get(words[0])
+        if b is None:
+            raise FrameError(f"line {lineno}: unknown bone {words[0][:40]!r}", "unknown_joint")
+        if b in self.seen:
+            raise FrameError(f"line {lineno}: duplicate bone {words[0]!r}", "duplicate")
+        want = 10 if tab.offset[b] else 7
+        if len(words) != want:
+            raise FrameError(f"line {lineno}: {words[0]} needs {want - 1} values", "syntax")
+        q = np.array([_num(w, lineno, words[0]) for w in words[1:5]])
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > NORM_TOLERANCE:
+            raise FrameError(f"line {lineno}: {words[0]} quaternion norm {norm:.4f}, not 1",
+                             "bad_number")
+        self.rot[b] = q / norm
+        self.length[b] = _num(words[5], lineno, "length")
+        if self.length[b] < 0:
+            raise FrameError(f"line {lineno}: negative length", "bad_number")
+        code = frame.STATE_OF.get(words[6])
+        if code is None:
+            raise FrameError(f"line {lineno}: unknown state {words[6]!r}", "bad_state")
+        self.state[b] = code
+        if want == 10:
+            self.offset[b] = [_num(w, lineno, "offset") for w in words[7:10]]
+        self.seen.add(b)
+
+    def body(self, lineno: int) -> rig.RigBody:
+        if len(self.seen) != len(rig.NAMES):
+            missing = [n for i, n in enumerate(rig.NAMES) if i not in self.seen]
+            raise FrameError(f"line {lineno}: body {self.id} lacks {', '.join(missing[:3])}",
+                             "syntax")
+        return rig.RigBody(self.id, self.rot, self.length, self.offset, self.state)
+
+
+def parse(payload: bytes | bytearray | str, *, max_bodies: int = frame.MAX_BODIES,
+          max_bytes: int = frame.MAX_BYTES) -> rig.RigFrame:
+    """Parse one RIG/1 message. Raises FrameError naming the line and the problem."""
+    if len(payload) > max_bytes:
+        raise FrameError(f"message of {len(payload)} bytes exceeds {max_bytes}", "oversize")
+    if isinstance(payload, (bytes, bytearray)):
+        try:
+            text = payload.decode("ascii")
+        except UnicodeDecodeError:
+            raise FrameError("message is not ASCII text", "encoding") from None
+    else:
+        text = payload
+    lines = text.splitlines()
+    if not lines:
+        raise FrameError("line 1: empty message", "header")
+    seq, t, extra = _header(lines[0])
+    tab = rig.table()
+    bodies: list[rig.RigBody] = []
+    ids: set[str] = set()
+    block: _Block | None = None
+    lineno = 1
+    for lineno, line in enumerate(lines[1:], start=2):
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "body":
+            if block is not None:
+                bodies.append(block.body(lineno))
+                block = None
+            if len(words) not in (2, 3) or (len(words) == 3 and words[2] != "lost"):
+                raise FrameError(f"line {lineno}: expected 'body <id>[ lost]'", "syntax")
+            if words[1] in ids:
+                raise FrameError(f"line {lineno}: duplicate body {words[1]!r}", "duplicate")
+            ids.add(words[1])
+            if len(ids) > max_bodies:
+                raise FrameError(f"line {lineno}: more than {max_bodies} bodies",
+                                 "too_many_bodies")
+            if len(words) == 3:
+                bodies.append(rig.RigBody(words[1]))
+            else:
+                block = _Block(words[1])
+            continue
+        if block is None:
+            raise FrameError(f"line {lineno}: bone line outside a tracked body block", "syntax")
+        block.line(words, lineno, tab)
+    if block is not None:
+        bodies.append(block.body(lineno))
+    return rig.RigFrame(seq, t, tuple(bodies), extra)
+
+
+def serialize(fr: rig.RigFrame) -> bytes:
+    """Encode a RigFrame as RIG/1: quaternions to 6 decimals, lengths and offsets to 0.1 mm.
+    ``parse(serialize(f))`` round-trips to that precision."""
+    head = [f"{MAGIC} seq={fr.seq} t={fr.t:.6f}"]
+    head.extend(f"{k}={v}" for k, v in fr.extra.items())
+    out = [" ".join(head)]
+    tab = rig.table()
+    for body in fr.bodies:
+        if body.rot is None or body.length is None or body.offset is None or body.state is None:
+            out.append(f"body {body.id} lost")
+            continue
+        out.append(f"body {body.id}")
+        rot, length, off = body.rot.tolist(), body.length.tolist(), body.offset.tolist()
+        for i, name in enumerate(rig.NAMES):
+            w, x, y, z = rot[i]
+            line = (f"{name} {w:.6f} {x:.6f} {y:.6f} {z:.6f} {length[i]:.4f} "
+                    f"{frame.LETTERS[body.state[i]]}")
+            if tab.offset[i]:
+                ox, oy, oz = off[i]
+                line += f" {ox:.4f} {oy:.4f} {oz:.4f}"
+            out.append(line)
+    return ("\n".join(out) + "\n").encode("ascii")
