@@ -1,8 +1,8 @@
 """Client-side requests to a running appliance: read its status, tune it, over MQTT only.
 
 ``fetch`` reads the retained ``edge/info`` and ``edge/status`` (and the broker's client count
-where it publishes ``$SYS``); ``health`` judges them; ``request`` sends one ``edge/control``
-request and waits for its ``{status, data, error}`` reply.
+where it publishes ``$SYS``, and the running bridges' ``edge/bridges/<id>``); ``health`` judges
+them; ``request`` sends one ``edge/control`` request and waits for its ``{status, data, error}`` reply.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from edge.daemon import CONTROL_TOPIC, INFO_TOPIC, STATUS_TOPIC
 from edge.errors import EdgeError
 
 SYS_CLIENTS = "$SYS/broker/clients/connected"
+BRIDGES = "edge/bridges/+"  # running bridges (edge osc), retained, cleared by their wills
 
 
 class UnreachableError(EdgeError):
@@ -36,6 +37,7 @@ class Snapshot:
     info: dict[str, Any] | None = None
     status: dict[str, Any] | None = None
     clients: int | None = None
+    bridges: dict[str, dict[str, Any]] = field(default_factory=dict)  # edge/bridges/<id>
     received_at: float = field(default_factory=time.time)
 
 
@@ -76,8 +78,12 @@ def fetch(cfg: config.Mqtt, timeout: float = 2.0) -> Snapshot:
             if msg.topic == SYS_CLIENTS:
                 snap.clients = int(msg.payload)
                 return
-            data = json.loads(msg.payload)
+            data = json.loads(msg.payload) if msg.payload else None
         except ValueError:
+            return
+        if msg.topic.startswith("edge/bridges/"):
+            if isinstance(data, dict) and data.get("online"):
+                snap.bridges[msg.topic.rsplit("/", 1)[-1]] = data
             return
         if msg.topic == INFO_TOPIC and isinstance(data, dict):
             snap.info = data
@@ -88,7 +94,7 @@ def fetch(cfg: config.Mqtt, timeout: float = 2.0) -> Snapshot:
 
     client = _connect(cfg, "status", timeout)
     client.on_message = on_message
-    client.subscribe([(INFO_TOPIC, 0), (STATUS_TOPIC, 0), (SYS_CLIENTS, 0)])
+    client.subscribe([(INFO_TOPIC, 0), (STATUS_TOPIC, 0), (SYS_CLIENTS, 0), (BRIDGES, 0)])
     done.wait(timeout)
     time.sleep(0.05)  # let $SYS, if the broker has it, arrive with the retained pair
     client.loop_stop()

@@ -72,6 +72,7 @@ def status(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, use
             click.echo(json_.dumps({"healthy": not problems, "reachable": True,
                                     "host": snap.host, "port": snap.port, "clients": snap.clients,
                                     "problems": problems, "status": snap.status,
+                                    "bridges": snap.bridges,
                                     "settings": (snap.info or {}).get("pipeline")}))
         else:
             if watch_s is not None:
@@ -109,6 +110,9 @@ def format_status(snap: Any, problems: list[str]) -> str:
                                                         "noise_tracked", "bone_tolerance")
                           if k in settings)
         lines.append(f"  settings   {shown}")
+    for b in (getattr(snap, "bridges", None) or {}).values():
+        lines.append(f"  bridge {b.get('id')}: {b.get('kind')} → {b.get('target')}, stream "
+                     f"{b.get('stream')}, body {b.get('body')}, {b.get('sent_hz')} Hz")
     lines += [f"  problem    {p}" for p in problems]
     return "\n".join(lines)
 

@@ -301,6 +301,17 @@ def fk(tab: Table, rot: Arr, length: Arr, offset: Arr) -> Arr:
     return out
 
 
+def world(tab: Table, rot: Arr) -> Arr:
+    """Global rotations ``(N, B, 4)`` from local ones: ``G_b = G_p ⊗ q_b`` down the tree."""
+    g = np.zeros_like(rot)
+    ident = np.array([1.0, 0.0, 0.0, 0.0])
+    for lvl in tab.levels:
+        par = tab.parent[lvl]
+        gp = np.where((par < 0)[None, :, None], ident, g[:, np.maximum(par, 0)])
+        g[:, lvl] = quat.mul(gp, rot[:, lvl])
+    return g
+
+
 # -- the stream: one rig frame per corrected frame, state per body -------------------------
 @dataclass(frozen=True, eq=False)
 class RigBody:
