@@ -2,7 +2,8 @@
 
 ``fetch`` reads the retained ``edge/info`` and ``edge/status`` (and the broker's client count
 where it publishes ``$SYS``, and the running bridges' ``edge/bridges/<id>``); ``health`` judges
-them; ``request`` sends one ``edge/control`` request and waits for its ``{status, data, error}`` reply.
+them; ``request`` sends one ``edge/control`` request and waits for its
+``{status, data, error}`` reply.
 """
 
 from __future__ import annotations

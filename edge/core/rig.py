@@ -204,9 +204,9 @@ def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
     ident[..., 0] = 1.0
     pv = ident if prev is None else np.where(has_prev[:, None, None], prev, ident)
     hold = quat.mul(quat.arc(quat.rotate(pv, a), d), pv)
-    # -- bones with cues, all at once --------------------------------------------------
+    # -- bones with cues, all at once: the candidates from the cues ---------------------
     cb = tab.cued
-    dc, ac, hc = d[:, cb], a[:, cb], hold[:, cb]
+    dc, ac = d[:, cb], a[:, cb]
     v = xyz[:, tab.cue_to[cb]] - xyz[:, tab.cue_from[cb]]  # (N, K, C, 3)
     dd = np.broadcast_to(dc[:, :, None], v.shape)
     s = v - np.sum(v * dd, -1, keepdims=True) * dd  # s = v − (v·d) d
@@ -214,45 +214,66 @@ def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
     sin = s_norm / np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
     conf = _smoothstep((sin - tab.cue_lo[cb]) / (tab.cue_hi[cb] - tab.cue_lo[cb]))
     conf = np.where(s_norm > 1e-4, conf * tab.cue_share[cb], 0.0)
-    cue_q = quat.align(_frame_quat(dd, s_unit, np.broadcast_to(ac[:, :, None], v.shape),
-                                   np.broadcast_to(tab.cue_rest[cb], v.shape)),
-                       hc[:, :, None])
-    # the gate: a cue too far in twist from the parent's hold (swung onto d) is ignored
-    hp = hold[:, np.maximum(tab.parent[cb], 0)]
-    hp = np.where((tab.parent[cb] >= 0)[None, :, None], hp, ident[:, cb])
-    ref = quat.mul(quat.arc(quat.rotate(hp, ac), dc), hp)
-    off = np.abs(quat.twist_angle(quat.mul(cue_q, quat.conj(ref)[:, :, None]), dd))
-    conf = np.where(off <= tab.limit[cb][None, :, None], conf, 0.0)
     conf = np.where((length[:, cb] > 1e-6)[..., None], conf, 0.0)
-    # priority blend: cue k takes its confidence of what earlier cues left, times the
-    # smoothing gain α = 1 − exp(−dt/τ); the hold keeps the rest
+    cue_raw = _frame_quat(dd, s_unit, np.broadcast_to(ac[:, :, None], v.shape),
+                          np.broadcast_to(tab.cue_rest[cb], v.shape))
+    # smoothing gain α = 1 − exp(−dt/τ), and the largest twist this frame
     gain = np.ones((nb, 1))
     if dt is not None and twist_smoothing > 0:
         gain = np.where(has_prev, 1.0 - np.exp(-np.clip(dt, 0.0, 1.0) / twist_smoothing),
                         1.0)[:, None]
-    total = np.zeros_like(hc)
-    left = np.ones(dc.shape[:-1])
-    for k in range(MAX_CUES):
-        w = conf[:, :, k] * left
-        total += (gain * w)[..., None] * cue_q[:, :, k]
-        left = left - w
-    total += (1.0 - gain * (1.0 - left))[..., None] * hc
-    q = np.where(np.linalg.norm(total, axis=-1, keepdims=True) > 0.3, quat.normalize(total), hc)
-    # the twist speed limit: turn from the hold by at most max_twist_speed·dt about d
-    tw = quat.twist_angle(quat.mul(q, quat.conj(hc)), dc)
     step = np.inf if dt is None else max_twist_speed * np.clip(dt, 0.0, 0.25)
     lim = np.where(has_prev, step, np.inf)[:, None]
-    q = np.where((np.abs(tw) > lim)[..., None],
-                 quat.mul(quat.about(dc, np.clip(tw, -lim, lim)), hc), q)
+    limit = tab.limit[cb][None, :, None]
+    cue_parent = tab.parent[cb]
+    rooted = (cue_parent < 0)[None, :, None]
+
+    def cued(hp: Arr) -> Arr:
+        """The cue bones' rotations, given their parents' (``hp``, for the gate and, on a
+        body's first frame, the fallback)."""
+        ref = quat.mul(quat.arc(quat.rotate(hp, ac), dc), hp)  # the parent's, swung onto d
+        hc = np.where(has_prev[:, None, None], hold[:, cb], ref)
+        cue_q = quat.align(cue_raw, hc[:, :, None])
+        # the gate: a cue too far in twist from the parent's swing is ignored
+        off = np.abs(quat.twist_angle(quat.mul(cue_q, quat.conj(ref)[:, :, None]), dd))
+        cf = np.where(off <= limit, conf, 0.0)
+        # priority blend: cue k takes its confidence of what earlier cues left (times α);
+        # the hold keeps the rest
+        total = np.zeros_like(hc)
+        left = np.ones(dc.shape[:-1])
+        for k in range(MAX_CUES):
+            w = cf[:, :, k] * left
+            total += (gain * w)[..., None] * cue_q[:, :, k]
+            left = left - w
+        total += (1.0 - gain * (1.0 - left))[..., None] * hc
+        q = np.where(np.linalg.norm(total, axis=-1, keepdims=True) > 0.3,
+                     quat.normalize(total), hc)
+        # the twist speed limit: turn from the hold by at most max_twist_speed·dt about d
+        tw = quat.twist_angle(quat.mul(q, quat.conj(hc)), dc)
+        q = np.where((np.abs(tw) > lim)[..., None],
+                     quat.mul(quat.about(dc, np.clip(tw, -lim, lim)), hc), q)
+        return quat.align(q, hc)
+
+    def swing(g: Arr) -> None:
+        """The bones without cues: the parent's rotation swung onto the bone, in place."""
+        for lvl in tab.swing_levels:
+            gp = g[:, tab.parent[lvl]]
+            pa = quat.rotate(gp, a[:, lvl])
+            short = (length[:, lvl] < 1e-6) | (tab.tail[lvl] < 0)[None, :]
+            dl = np.where(short[..., None], pa, d[:, lvl])
+            g[:, lvl] = quat.align(quat.mul(quat.arc(pa, dl), gp), hold[:, lvl])
+
+    # parents: last frame's, swung (a body's first frame: the rest's, then twice refined
+    # from this frame's own solution, so a cue bone's fallback sits on its solved parent)
     g = ident.copy()
-    g[:, cb] = quat.align(q, hc)
-    # -- bones without cues: the parent's rotation swung onto the bone ------------------
-    for lvl in tab.swing_levels:
-        gp = g[:, tab.parent[lvl]]
-        pa = quat.rotate(gp, a[:, lvl])
-        short = (length[:, lvl] < 1e-6) | (tab.tail[lvl] < 0)[None, :]
-        dl = np.where(short[..., None], pa, d[:, lvl])
-        g[:, lvl] = quat.align(quat.mul(quat.arc(pa, dl), gp), hold[:, lvl])
+    hp = np.where(rooted, ident[:, cb], hold[:, np.maximum(cue_parent, 0)])
+    g[:, cb] = cued(hp)
+    swing(g)
+    for _ in range(0 if has_prev.all() else 2):
+        solved = np.where(has_prev[:, None, None], hold[:, np.maximum(cue_parent, 0)],
+                          g[:, np.maximum(cue_parent, 0)])
+        g[:, cb] = cued(np.where(rooted, ident[:, cb], solved))
+        swing(g)
     return g
 
 
@@ -370,8 +391,8 @@ class Rig:
             dt = np.zeros(nb)
             for i, b in enumerate(live):
                 st = self.state.get(b.id)
-                if st is not None and 0.0 < fr.t - st[0] < 1.0:
-                    dt[i], prev[i], prev_local[i] = fr.t - st[0], st[1], st[2]
+                if st is not None and abs(fr.t - st[0]) < 1.0:  # a stalled clock too
+                    dt[i], prev[i], prev_local[i] = max(fr.t - st[0], 0.0), st[1], st[2]
             g = solve(tab, xyz, prev, dt, self.max_twist_speed, self.twist_smoothing)
             q = local(tab, g)
             # sign continuity: nearest the last frame's, else w >= 0
