@@ -163,6 +163,7 @@ class Bridge:
         self.counts = {"frames": 0, "dropped": 0, "sent": 0}
         self.started = time.time()
         self.sent_hz = 0.0
+        self.stopping = False
 
     # -- MQTT (paho's thread) ------------------------------------------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -182,6 +183,8 @@ class Bridge:
 
     def _on_disconnect(self, _c: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
                        ) -> None:
+        if self.stopping:
+            return
         log.warning("lost the broker %s:%d (%s); reconnecting", self.cfg.host, self.cfg.port, rc)
         if self.status_on and time.monotonic() - self.connected_at < 2.0:
             self.short_drops += 1
@@ -216,7 +219,9 @@ class Bridge:
         with self.lock:
             current = self.pose.body if self.pose is not None else None
         chosen = self._choose(live, current)
-        if chosen is None:
+        if chosen is None:  # the body left (lost or gone): stop sending until the next
+            with self.lock:
+                self.pose = None
             return
         rb = next(b for b in rf.bodies if b.id == chosen)
         if rb.rot is None:
@@ -315,6 +320,7 @@ class Bridge:
                     status_due = now + 5.0
                     self._publish_status()
         finally:
+            self.stopping = True
             if self.status_on and self.client.is_connected():
                 info = self.client.publish(self.topic, b"", qos=1, retain=True)
                 info.wait_for_publish(1.0)
