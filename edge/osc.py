@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import paho.mqtt.client as paho
 
-from edge import config, mqtt
+from edge import config, mqtt, service
 from edge.core import frame, rig, trackers
 from edge.errors import EdgeError, FrameError
 
@@ -299,6 +299,7 @@ class Bridge:
         start = time.monotonic()
         k = 1
         window = (start, 0)
+        service.ready()
         status_due = start + 5.0
         try:
             while not stop.is_set():
@@ -313,6 +314,7 @@ class Bridge:
                     self.send(now)
                 except OSError as exc:  # an unreachable target: keep going
                     log.debug("OSC send failed: %s", exc)
+                service.watchdog()
                 k = max(k + 1, int((now - start) * self.opts.rate) + 1)  # skip, never burst
                 if now >= status_due:
                     self.sent_hz = (self.counts["sent"] - window[1]) / (now - window[0])
@@ -321,6 +323,7 @@ class Bridge:
                     self._publish_status()
         finally:
             self.stopping = True
+            service.stopping()
             if self.status_on and self.client.is_connected():
                 info = self.client.publish(self.topic, b"", qos=1, retain=True)
                 info.wait_for_publish(1.0)

@@ -13,11 +13,13 @@ from edge.errors import EdgeError
 
 @cli.command()
 @mqtt_options
-@click.option("--target", default=None, metavar="HOST:PORT",
-              help="VRChat's OSC input (default: found by OSCQuery, else 127.0.0.1:9000).")
-@click.option("--stream", default=None, metavar="NAME",
+@click.option("--target", envvar="EDGE_OSC_TARGET", default=None, metavar="HOST:PORT",
+              help="VRChat's OSC input [EDGE_OSC_TARGET] (default: found by OSCQuery, else "
+                   "127.0.0.1:9000).")
+@click.option("--stream", envvar="EDGE_OSC_STREAM", default=None, metavar="NAME",
               help="skeleton/corrected/NAME, or a whole topic (default: the first stream seen).")
-@click.option("--trackers", "kinds", default="hip,chest,feet,knees,elbows", show_default=True,
+@click.option("--trackers", "kinds", envvar="EDGE_OSC_TRACKERS",
+              default="hip,chest,feet,knees,elbows", show_default=True,
               help="Which trackers: some of hip,chest,feet,knees,elbows.")
 @click.option("--body", default="nearest", show_default=True,
               help="The body to follow: nearest (to the sensor), or a body id.")
