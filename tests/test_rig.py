@@ -73,6 +73,28 @@ def _steps(frames: list[rig.RigFrame]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(dots), np.array(angles)
 
 
+def _worst_twist_speed(frames: list[rig.RigFrame]) -> float:
+    """The fastest twist (rad/s) of a bone with cues about its own axis, from one frame to the
+    next: the rotation against last frame's swung onto the new direction (the hold)."""
+    cued = TAB.cued
+    a = TAB.rest[cued]
+    prev: dict[str, tuple[float, np.ndarray]] = {}
+    worst = 0.0
+    for rf in frames:
+        for b in rf.bodies:
+            if b.rot is None:
+                continue
+            g = rig.world(TAB, b.rot[None])[0][cued]
+            if b.id in prev and rf.t > prev[b.id][0]:
+                t0, g0 = prev[b.id]
+                d = quat.rotate(g, a)
+                hold = quat.mul(quat.arc(quat.rotate(g0, a), d), g0)
+                tw = np.abs(quat.twist_angle(quat.mul(g, quat.conj(hold)), d))
+                worst = max(worst, float(tw.max()) / (rf.t - t0))
+            prev[b.id] = (rf.t, g)
+    return worst
+
+
 @pytest.mark.parametrize("name", sorted(p.name for p in DATA.glob("Ges*.csv")))
 def test_fk_rebuilds_real_recordings_within_5mm(name: str) -> None:
     frames = _corrected(list(importers.laban(DATA / name)))
@@ -81,6 +103,7 @@ def test_fk_rebuilds_real_recordings_within_5mm(name: str) -> None:
     assert worst < TOL, f"{name}: FK off by {worst * 1000:.2f} mm"
     dots, _ = _steps(out)
     assert (dots > 0).all()  # sign continuity: never the far one of ±q
+    assert _worst_twist_speed(out) <= rig.Rig().max_twist_speed * 1.001  # no flips
     for rf in out:
         for b in rf.bodies:
             if b.rot is not None:
@@ -325,3 +348,52 @@ def test_play_space_puts_the_feet_on_the_floor_facing_forward() -> None:
     np.testing.assert_allclose(got["1"][1], 0.0, atol=1e-6)  # hips facing +z, upright
     fixed = trackers.calibrate([(x, g[0])], yaw=90.0, height=2.0)
     assert fixed.floor == -2.0 and fixed.yaw == 90.0
+
+
+def test_clean_rig_writes_a_rig_beside_every_corrected_frame(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from edge.cli import cli
+
+    src, dst = tmp_path / "raw.jsonl", tmp_path / "out.jsonl"
+    (tmp_path / "none.toml").write_text("")
+    with recording.atomic_writer(src) as w:
+        w.write_all(importers.laban(DATA / "Ges06_chickenwing.csv"))
+    res = CliRunner().invoke(cli, ["--config", str(tmp_path / "none.toml"), "clean", str(src),
+                                   str(dst), "--rig"])
+    assert res.exit_code == 0, res.output
+    out = list(recording.read(dst))
+    corrected = [r for r in out if r.topic == "skeleton/corrected/kinect"]
+    rigs = [r for r in out if r.topic == "skeleton/rig/kinect"]
+    assert len(corrected) == len(rigs) > 200
+    worst, n, _ = _round_trip([frame.parse(r.payload) for r in corrected])
+    for c, r in zip(corrected[:50], rigs[:50], strict=True):
+        assert rigframe.parse(r.payload).seq == frame.parse(c.payload).seq and r.t == c.t
+    assert worst < TOL and n > 200
+
+
+def test_status_lists_running_bridges() -> None:
+    from edge import ask
+    from edge.cli.client import format_status
+
+    snap = ask.Snapshot("box", 1883, status={"online": True, "version": "x"},
+                        bridges={"osc-box-1": {"id": "osc-box-1", "kind": "osc",
+                                               "target": "10.0.0.2:9000", "online": True,
+                                               "stream": "skeleton/corrected/k1", "body": "3",
+                                               "sent_hz": 60.0}})
+    text = format_status(snap, [])
+    assert "bridge osc-box-1: osc → 10.0.0.2:9000, stream skeleton/corrected/k1, body 3, " \
+           "60.0 Hz" in text
+
+
+def test_osc_refuses_a_bad_target_or_tracker_kind(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from edge.cli import cli
+
+    (tmp_path / "none.toml").write_text("")
+    base = ["--config", str(tmp_path / "none.toml"), "osc", "--host", "127.0.0.1"]
+    for extra, word in ((["--target", "nowhere"], "HOST:PORT"),
+                        (["--trackers", "hip,tail"], "--trackers")):
+        res = CliRunner().invoke(cli, [*base, *extra])
+        assert res.exit_code == 3 and word in res.output, res.output

@@ -22,9 +22,11 @@ from edge.errors import EdgeError
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
               help="Any pipeline key, e.g. --set process_noise=3.")
 @click.option("--smooth", is_flag=True, help="Non-causal RTS smoothing for offline cleanup.")
+@click.option("--rig", "with_rig", is_flag=True,
+              help="Also write each frame's bone rotations (RIG/1 on skeleton/rig/<sensor>).")
 @click.pass_context
 def clean(ctx: click.Context, src: str, dst: str, rate: float | None, method: str | None,
-          sets: tuple[str, ...], smooth: bool) -> None:
+          sets: tuple[str, ...], smooth: bool, with_rig: bool) -> None:
     """Correct a recording offline, exactly as the live daemon would."""
     from edge.core import clean as cleaning
     from edge.core import recording
@@ -45,6 +47,10 @@ def clean(ctx: click.Context, src: str, dst: str, rate: float | None, method: st
             from edge.core import offline
 
             out = iter(offline.smooth_records(list(out), cfg))
+        if with_rig:
+            from edge.core import rigframe
+
+            out = rigframe.with_rig(out, cfg)
         with recording.atomic_writer(dst) as writer:
             writer.write_all(out)
     except EdgeError as exc:

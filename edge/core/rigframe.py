@@ -17,10 +17,12 @@ the head's offset in the parent's frame (m); the Hips' offset is the hips' posit
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from edge.core import frame, rig
+from edge import config
+from edge.core import frame, recording, rig
 from edge.errors import FrameError
 
 MAGIC = "RIG/1"
@@ -177,3 +179,22 @@ def serialize(fr: rig.RigFrame) -> bytes:
                 line += f" {ox:.4f} {oy:.4f} {oz:.4f}"
             out.append(line)
     return ("\n".join(out) + "\n").encode("ascii")
+
+
+def with_rig(records: Iterable[recording.Record], cfg: config.Config
+             ) -> Iterator[recording.Record]:
+    """Corrected records, each followed by its rig on ``<rig.prefix>/<sensor>`` (as the daemon
+    publishes it): what ``edge clean --rig`` writes."""
+    prefix = cfg.daemon.corrected_prefix + "/"
+    rigs: dict[str, rig.Rig] = {}
+    for rec in records:
+        yield rec
+        name = rec.topic[len(prefix):] if rec.topic.startswith(prefix) else ""
+        if not name or "/" in name:
+            continue
+        r = rigs.setdefault(name, rig.Rig(max_twist_speed=cfg.rig.max_twist_speed,
+                                          twist_smoothing=cfg.rig.twist_smoothing))
+        rf = r.update(frame.parse(rec.payload))
+        if rf is not None:
+            yield recording.Record(rec.t, f"{cfg.rig.prefix}/{name}",
+                                   serialize(rf).decode("ascii"))
