@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from edge import config, importers
-from edge.core import frame, topology
+from edge.core import frame, rig, rigframe, topology
 from edge.core.pipeline import SensorPipeline
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,7 +59,8 @@ def main() -> None:
     topo = topology.get()
     recs = list(importers.laban(ROOT / "tests/data/Ges01_wavehand.csv"))
     frames = [frame.parse(r.payload) for r in recs]
-    print(f"{'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} {'serialize':>10}  (µs per frame)")
+    print(f"{'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} {'serialize':>10} {'rig':>9} "
+          f"{'rig text':>9}  (µs per frame)")
     for nb in (1, 6):
         bodies = [tuple(frame.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
                         for i in range(nb)) for f in frames]
@@ -83,7 +84,20 @@ def main() -> None:
         t_push = best(push, args.n)
         t_tick = best(lambda: pipe.tick(state["t"] + 0.01), args.n)
         t_ser = best(lambda: frame.serialize(out), args.n)
-        print(f"{nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f}")
+        rigger = rig.Rig()
+        clock = {"t": out.t}
+
+        def rig_step() -> None:  # a new frame time each call: the hold path, as live
+            clock["t"] += 1 / 60
+            rigger.update(frame.Frame(out.seq, clock["t"], out.bodies))
+
+        rig_step()
+        t_rig = best(rig_step, max(1, args.n // 10))
+        rf = rigger.update(frame.Frame(out.seq, clock["t"] + 1 / 60, out.bodies))
+        assert rf is not None
+        t_rig_ser = best(lambda: rigframe.serialize(rf), args.n)
+        print(f"{nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f} "
+              f"{t_rig:>9.1f} {t_rig_ser:>9.1f}")
 
     # the same filter: one bank over 25 joints against 25 per-joint filter objects
     rng = np.random.default_rng(0)

@@ -164,8 +164,13 @@ def supports(topo_name: str) -> bool:
     return True
 
 
+def _norm(v: Arr) -> Arr:
+    out: Arr = np.sqrt(np.einsum("...i,...i->...", v, v))
+    return out
+
+
 def _unit(v: Arr) -> tuple[Arr, Arr]:
-    n = np.linalg.norm(v, axis=-1)
+    n = _norm(v)
     return v / np.maximum(n, 1e-12)[..., None], n
 
 
@@ -211,7 +216,7 @@ def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
     dd = np.broadcast_to(dc[:, :, None], v.shape)
     s = v - np.sum(v * dd, -1, keepdims=True) * dd  # s = v − (v·d) d
     s_unit, s_norm = _unit(s)
-    sin = s_norm / np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
+    sin = s_norm / np.maximum(_norm(v), 1e-9)
     conf = _smoothstep((sin - tab.cue_lo[cb]) / (tab.cue_hi[cb] - tab.cue_lo[cb]))
     conf = np.where(s_norm > 1e-4, conf * tab.cue_share[cb], 0.0)
     conf = np.where((length[:, cb] > 1e-6)[..., None], conf, 0.0)
@@ -246,7 +251,7 @@ def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
             total += (gain * w)[..., None] * cue_q[:, :, k]
             left = left - w
         total += (1.0 - gain * (1.0 - left))[..., None] * hc
-        q = np.where(np.linalg.norm(total, axis=-1, keepdims=True) > 0.3,
+        q = np.where(_norm(total)[..., None] > 0.3,
                      quat.normalize(total), hc)
         # the twist speed limit: turn from the hold by at most max_twist_speed·dt about d
         tw = quat.twist_angle(quat.mul(q, quat.conj(hc)), dc)
