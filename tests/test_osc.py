@@ -19,12 +19,15 @@ import numpy as np
 import pytest
 from conftest import BACKENDS, BrokerProcess, PahoClient
 from test_daemon import Publisher, start_daemon
+from test_discovery import Netns, netns
 
 from edge import ask, config, sensor
 from edge.core import frame, rig, rigframe
 
 pythonosc = pytest.importorskip("pythonosc")
 from pythonosc import dispatcher, osc_server  # noqa: E402
+
+__all__ = ["netns"]  # a fixture used here
 
 RAW = "skeleton/raw/k1"
 OUT = "skeleton/corrected/k1"
@@ -231,3 +234,62 @@ def test_bridge_survives_the_body_leaving_and_a_broker_restart(
         _stop(proc)
         pub.close()
         d.stop()
+
+
+_FAKE_VRCHAT = """
+import json, socket, sys, threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+import zeroconf
+addr = sys.argv[1]
+class Handler(BaseHTTPRequestHandler):
+    def do_GET(self):
+        info = {"NAME": "VRChat-Client-EDGE01", "OSC_IP": addr, "OSC_PORT": 9123,
+                "OSC_TRANSPORT": "UDP"}
+        body = json.dumps(info if "HOST_INFO" in self.path else {}).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+    def log_message(self, *args):
+        pass
+srv = HTTPServer((addr, 0), Handler)
+threading.Thread(target=srv.serve_forever, daemon=True).start()
+zc = zeroconf.Zeroconf(interfaces=[addr])
+info = zeroconf.ServiceInfo("_oscjson._tcp.local.", "VRChat-Client-EDGE01._oscjson._tcp.local.",
+                            addresses=[socket.inet_aton(addr)], port=srv.server_address[1],
+                            server="vrchat-edge01.local.")
+zc.register_service(info)
+print("registered", flush=True)
+sys.stdin.read()
+zc.unregister_service(info)
+zc.close()
+"""
+
+
+def test_osc_finds_vrchat_by_oscquery(netns: Netns) -> None:
+    """Zero configuration: VRChat (a stand-in advertising _oscjson._tcp and answering
+    HOST_INFO) in one network namespace, the bridge's lookup in the other."""
+    pytest.importorskip("zeroconf")
+    root = Path(__file__).resolve().parents[1]
+    look = [sys.executable, "-c", "from edge import osc; print(osc.find_vrchat(1.0))"]
+    none = netns.run(netns.b, *look, timeout=30, cwd=root)
+    assert none.stdout.strip() == "None", none
+    fake = subprocess.Popen(["ip", "netns", "exec", netns.a, sys.executable, "-c", _FAKE_VRCHAT,
+                             netns.addr_a], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=root)
+    try:
+        assert fake.stdout is not None
+        line = fake.stdout.readline()
+        assert line.startswith("registered"), (line, fake.stderr and fake.stderr.read())
+        look[-1] = "from edge import osc; print(osc.find_vrchat(5.0))"
+        found = netns.run(netns.b, *look, timeout=30, cwd=root)
+        assert found.stdout.strip() == f"('{netns.addr_a}', 9123)", found
+    finally:
+        assert fake.stdin is not None
+        fake.stdin.close()
+        try:
+            fake.wait(10)
+        except subprocess.TimeoutExpired:
+            fake.kill()
+            fake.wait()
