@@ -169,6 +169,12 @@ class Bridge:
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
                     ) -> None:
         if rc.is_failure:
+            if self.status_on:  # e.g. anonymous may not publish the will on edge/bridges/<id>
+                log.warning("broker %s:%d refused the connection (%s): trying again without "
+                            "the %s entry", self.cfg.host, self.cfg.port, rc, self.topic)
+                self.status_on = False
+                client.will_clear()
+                return
             log.error("broker %s:%d refused the connection: %s", self.cfg.host, self.cfg.port, rc)
             return
         self.connected_at = time.monotonic()
@@ -183,7 +189,7 @@ class Bridge:
 
     def _on_disconnect(self, _c: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
                        ) -> None:
-        if self.stopping:
+        if self.stopping or not self.connected_at:
             return
         log.warning("lost the broker %s:%d (%s); reconnecting", self.cfg.host, self.cfg.port, rc)
         if self.status_on and time.monotonic() - self.connected_at < 2.0:

@@ -293,3 +293,37 @@ def test_osc_finds_vrchat_by_oscquery(netns: Netns) -> None:
         except subprocess.TimeoutExpired:
             fake.kill()
             fake.wait()
+
+
+def test_bridge_without_an_account_on_a_broker_with_accounts(
+        broker_factory: Callable[..., BrokerProcess], osc: OscServer, tmp_path: Path) -> None:
+    """Anonymous may read but not publish: the broker refuses the bridge's will on
+    edge/bridges/<id>; the bridge goes on without its entry and sends the trackers."""
+    from edge import mqtt, users
+
+    path = tmp_path / "users"
+    users.add(path, "edged", "daemon", "", "daemon-secret")
+    users.add(path, "k1", "sensor", "k1", "sensor-secret")
+    b = broker_factory("amqtt", users_file=str(path))
+    d = start_daemon(b, tmp_path, '[mqtt]\nusername = "edged"\npassword = "daemon-secret"\n')
+    pub = mqtt.client(config.Mqtt(host=b.host, port=b.port, username="k1",
+                                  password="sensor-secret"), "standin")
+    pub.connect(b.host, b.port)
+    pub.loop_start()
+    stop = threading.Event()
+    t = threading.Thread(target=sensor.run, args=(pub, RAW),
+                         kwargs={"bodies": 1, "duration": 25.0, "stop": stop}, daemon=True)
+    t.start()
+    proc = _bridge(b, osc.port, tmp_path, 20.0)
+    try:
+        _wait_for_trackers(osc, 0.0, 20.0)
+        assert proc.poll() is None
+        assert not ask.fetch(config.Mqtt(host=b.host, port=b.port), 2.0).bridges
+        assert "without the edge/bridges/" in (tmp_path / "osc.log").read_text()
+    finally:
+        _stop(proc)
+        stop.set()
+        t.join(5)
+        pub.loop_stop()
+        pub.disconnect()
+        d.stop()
