@@ -213,6 +213,7 @@ def test_twist_comes_from_the_elbow_plane_and_the_thumb() -> None:
     # the identity (the rest's bend plane), the forearm's is 90° about y
     x[IX["WristLeft"]] = x[IX["ElbowLeft"]] + [0, 0, -0.25]
     x[IX["HandLeft"]] = x[IX["WristLeft"]] + [0, 0, -0.08]
+    x[IX["HandTipLeft"]] = x[IX["HandLeft"]] + [0, 0, -0.05]
     x[IX["ThumbLeft"]] = x[IX["WristLeft"]] + [0.04, 0, -0.03]  # still toward the body's front
     rf = rig.Rig().update(frame.Frame(1, 0.0, (_body(x),)))
     assert rf is not None and rf.bodies[0].rot is not None
@@ -225,6 +226,7 @@ def test_twist_comes_from_the_elbow_plane_and_the_thumb() -> None:
     y = _tpose()
     y[IX["WristLeft"]] = y[IX["ElbowLeft"]] + [0, -0.25, 0]
     y[IX["HandLeft"]] = y[IX["WristLeft"]] + [0, -0.08, 0]
+    y[IX["HandTipLeft"]] = y[IX["HandLeft"]] + [0, -0.05, 0]
     y[IX["ThumbLeft"]] = y[IX["WristLeft"]] + [0.0, -0.03, -0.04]
     rf = rig.Rig().update(frame.Frame(1, 0.0, (_body(y),)))
     assert rf is not None and rf.bodies[0].rot is not None
@@ -239,6 +241,7 @@ def test_a_straightened_arm_holds_its_twist_and_a_flip_is_rate_limited() -> None
     bent = _tpose()
     bent[IX["WristLeft"]] = bent[IX["ElbowLeft"]] + [0, -0.18, -0.18]  # elbow plane 45° down
     bent[IX["HandLeft"]] = bent[IX["WristLeft"]] + [0, -0.05, -0.05]
+    bent[IX["HandTipLeft"]] = bent[IX["HandLeft"]] + [0, -0.03, -0.03]
     straight = _tpose()
     rolls = []
     for i in range(30):
@@ -397,3 +400,18 @@ def test_osc_refuses_a_bad_target_or_tracker_kind(tmp_path: Path) -> None:
                         (["--trackers", "hip,tail"], "--trackers")):
         res = CliRunner().invoke(cli, [*base, *extra])
         assert res.exit_code == 3 and word in res.output, res.output
+
+
+def test_a_flexed_wrist_does_not_twist_the_forearm() -> None:
+    low = rig.NAMES.index("LeftLowerArm")
+    x = _tpose()
+    wrist = x[IX["WristLeft"]].copy()
+    flex = quat.about(np.array([0.0, 0.0, 1.0]), np.array(np.radians(60.0)))  # hand down
+    for j in ("HandLeft", "HandTipLeft", "ThumbLeft"):
+        x[IX[j]] = wrist + quat.rotate(flex, x[IX[j]] - wrist)
+    rf = rig.Rig().update(frame.Frame(1, 0.0, (_body(x),)))
+    assert rf is not None and rf.bodies[0].rot is not None
+    roll = quat.twist_angle(rf.bodies[0].rot[low], np.array([-1.0, 0, 0]))
+    assert abs(np.degrees(roll)) < 1e-3
+    hand = rf.bodies[0].rot[rig.NAMES.index("LeftHand")]
+    assert np.degrees(quat.angle(hand, flex)) < 1e-3  # the flexion is the hand's own

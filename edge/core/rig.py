@@ -46,38 +46,41 @@ _RAMP = {"side": (0.2, 0.5), "bend": (0.14, 0.42), "thumb": (0.1, 0.3), "foot": 
 
 # The bone table (Unity HumanBodyBones names), parents before children:
 # (bone, parent, head joint, tail joint ("": none), rest direction, twist limit °, cues).
-# A cue (from joint, to joint, kind, rest direction, share): the component of the vector
-# from → to perpendicular to the bone points along the rest direction in the rest pose.
+# A cue (from joint, to joint, kind, rest direction, share, axis joint): the component of the
+# vector from → to perpendicular to the bone points along the rest direction in the rest pose.
+# With an axis joint the vector is first made perpendicular to from → axis: the thumb taken
+# across the hand (wrist → hand tip), so a flexed wrist does not read as a twisted forearm.
 BONES: tuple[tuple[str, str, str, str, str, float,
-                   tuple[tuple[str, str, str, str, float], ...]], ...] = (
+                   tuple[tuple[str, str, str, str, float, str], ...]], ...] = (
     ("Hips", "", "SpineBase", "SpineMid", "+Y", 180,
-     (("HipLeft", "HipRight", "side", "+X", 1.0),)),
+     (("HipLeft", "HipRight", "side", "+X", 1.0, ""),)),
     ("Spine", "Hips", "SpineMid", "SpineShoulder", "+Y", 180,
-     (("HipLeft", "HipRight", "side", "+X", 0.5),
-      ("ShoulderLeft", "ShoulderRight", "side", "+X", 1.0))),
+     (("HipLeft", "HipRight", "side", "+X", 0.5, ""),
+      ("ShoulderLeft", "ShoulderRight", "side", "+X", 1.0, ""))),
     ("Chest", "Spine", "SpineShoulder", "Neck", "+Y", 180,
-     (("ShoulderLeft", "ShoulderRight", "side", "+X", 1.0),)),
+     (("ShoulderLeft", "ShoulderRight", "side", "+X", 1.0, ""),)),
     ("Neck", "Chest", "Neck", "Head", "+Y", 180, ()),
     ("Head", "Neck", "Head", "", "+Y", 180, ()),
     ("LeftShoulder", "Chest", "SpineShoulder", "ShoulderLeft", "-X", 180, ()),
     ("LeftUpperArm", "LeftShoulder", "ShoulderLeft", "ElbowLeft", "-X", 180,
-     (("ElbowLeft", "WristLeft", "bend", "-Z", 1.0),)),
+     (("ElbowLeft", "WristLeft", "bend", "-Z", 1.0, ""),)),
     ("LeftLowerArm", "LeftUpperArm", "ElbowLeft", "WristLeft", "-X", 180,
-     (("WristLeft", "ThumbLeft", "thumb", "-Z", 1.0),)),
+     (("WristLeft", "ThumbLeft", "thumb", "-Z", 1.0, "HandTipLeft"),)),
     ("LeftHand", "LeftLowerArm", "WristLeft", "HandLeft", "-X", 180, ()),
     ("RightShoulder", "Chest", "SpineShoulder", "ShoulderRight", "+X", 180, ()),
     ("RightUpperArm", "RightShoulder", "ShoulderRight", "ElbowRight", "+X", 180,
-     (("ElbowRight", "WristRight", "bend", "-Z", 1.0),)),
+     (("ElbowRight", "WristRight", "bend", "-Z", 1.0, ""),)),
     ("RightLowerArm", "RightUpperArm", "ElbowRight", "WristRight", "+X", 180,
-     (("WristRight", "ThumbRight", "thumb", "-Z", 1.0),)),
+     (("WristRight", "ThumbRight", "thumb", "-Z", 1.0, "HandTipRight"),)),
     ("RightHand", "RightLowerArm", "WristRight", "HandRight", "+X", 180, ()),
     ("LeftUpperLeg", "Hips", "HipLeft", "KneeLeft", "-Y", 90,
-     (("KneeLeft", "AnkleLeft", "bend", "+Z", 1.0), ("AnkleLeft", "FootLeft", "foot", "-Z", 1.0))),
+     (("KneeLeft", "AnkleLeft", "bend", "+Z", 1.0, ""),
+      ("AnkleLeft", "FootLeft", "foot", "-Z", 1.0, ""))),
     ("LeftLowerLeg", "LeftUpperLeg", "KneeLeft", "AnkleLeft", "-Y", 180, ()),
     ("LeftFoot", "LeftLowerLeg", "AnkleLeft", "FootLeft", "-Z", 180, ()),
     ("RightUpperLeg", "Hips", "HipRight", "KneeRight", "-Y", 90,
-     (("KneeRight", "AnkleRight", "bend", "+Z", 1.0),
-      ("AnkleRight", "FootRight", "foot", "-Z", 1.0))),
+     (("KneeRight", "AnkleRight", "bend", "+Z", 1.0, ""),
+      ("AnkleRight", "FootRight", "foot", "-Z", 1.0, ""))),
     ("RightLowerLeg", "RightUpperLeg", "KneeRight", "AnkleRight", "-Y", 180, ()),
     ("RightFoot", "RightLowerLeg", "AnkleRight", "FootRight", "-Z", 180, ()),
 )
@@ -99,6 +102,7 @@ class Table:
     has_cues: npt.NDArray[np.bool_]  # (B,) twist from cues (else the parent's swing)
     cue_from: npt.NDArray[np.intp]  # (B, C) joint indices (0 where unused)
     cue_to: npt.NDArray[np.intp]
+    cue_axis: npt.NDArray[np.intp]  # (B, C) joint: v is first made ⊥ from → axis; -1: none
     cue_rest: Arr  # (B, C, 3)
     cue_share: Arr  # (B, C), 0 where unused
     cue_lo: Arr
@@ -120,6 +124,7 @@ def table(topo_name: str = "kinect_v2") -> Table:
     head = np.array([ix[b[2]] for b in BONES], dtype=np.intp)
     tail = np.array([ix[b[3]] if b[3] else -1 for b in BONES], dtype=np.intp)
     cf = np.zeros((n, MAX_CUES), dtype=np.intp)
+    ca = np.full((n, MAX_CUES), -1, dtype=np.intp)
     ct = np.zeros((n, MAX_CUES), dtype=np.intp)
     cr = np.zeros((n, MAX_CUES, 3))
     cs = np.zeros((n, MAX_CUES))
@@ -127,8 +132,9 @@ def table(topo_name: str = "kinect_v2") -> Table:
     hi = np.ones((n, MAX_CUES))
     for i, b in enumerate(BONES):
         cr[i] = np.roll(_AXES[b[4]], 1)  # unused slots: any axis ⊥ the rest direction
-        for k, (j0, j1, kind, rest, share) in enumerate(b[6]):
+        for k, (j0, j1, kind, rest, share, ax) in enumerate(b[6]):
             cf[i, k], ct[i, k], cr[i, k], cs[i, k] = ix[j0], ix[j1], _AXES[rest], share
+            ca[i, k] = ix[ax] if ax else -1
             lo[i, k], hi[i, k] = _RAMP[kind]
     depth = np.zeros(n, dtype=np.intp)
     for i in range(n):
@@ -147,7 +153,7 @@ def table(topo_name: str = "kinect_v2") -> Table:
         rest=np.array([_AXES[b[4]] for b in BONES]),
         limit=np.radians([b[5] for b in BONES]), offset=offset,
         has_cues=np.array([bool(b[6]) for b in BONES]),
-        cue_from=cf, cue_to=ct, cue_rest=cr, cue_share=cs, cue_lo=lo, cue_hi=hi,
+        cue_from=cf, cue_to=ct, cue_axis=ca, cue_rest=cr, cue_share=cs, cue_lo=lo, cue_hi=hi,
         levels=tuple(np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)),
         cued=cued,
         swing_levels=tuple(np.flatnonzero(sdepth == d) for d in range(1, int(sdepth.max()) + 1)),
@@ -213,6 +219,10 @@ def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
     cb = tab.cued
     dc, ac = d[:, cb], a[:, cb]
     v = xyz[:, tab.cue_to[cb]] - xyz[:, tab.cue_from[cb]]  # (N, K, C, 3)
+    has_axis = tab.cue_axis[cb] >= 0
+    if has_axis.any():  # v − (v·h) h, h the unit vector from → axis joint
+        h, _ = _unit(xyz[:, np.maximum(tab.cue_axis[cb], 0)] - xyz[:, tab.cue_from[cb]])
+        v = np.where(has_axis[..., None], v - np.sum(v * h, -1, keepdims=True) * h, v)
     dd = np.broadcast_to(dc[:, :, None], v.shape)
     s = v - np.sum(v * dd, -1, keepdims=True) * dd  # s = v − (v·d) d
     s_unit, s_norm = _unit(s)
