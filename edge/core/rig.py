@@ -186,11 +186,14 @@ def _smoothstep(x: Arr) -> Arr:
 
 
 def _frame_quat(d: Arr, s: Arr, a: Arr, c: Arr) -> Arr:
-    """The rotation taking rest axes (a, c ⊥ a) onto live axes (d, s ⊥ d), all unit:
-    ``R = [d s d×s] [a c a×c]ᵀ``."""
-    live = np.stack((d, s, quat.cross(d, s)), axis=-1)
-    rest = np.stack((a, c, quat.cross(a, c)), axis=-1)
-    return quat.from_matrix(live @ np.swapaxes(rest, -1, -2))
+    """The rotation taking rest axes (a, c ⊥ a) onto live axes (d, s ⊥ d), all unit: the arc
+    a → d, then the twist about d that turns the arc's image of c onto s,
+    ``θ = atan2(((q₁c) × s)·d, (q₁c)·s)``."""
+    q1 = quat.arc(a, d)
+    c1 = quat.rotate(q1, c)
+    theta = np.arctan2(np.einsum("...i,...i->...", quat.cross(c1, s), d),
+                       np.einsum("...i,...i->...", c1, s))
+    return quat.mul(quat.about(d, theta), q1)
 
 
 def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
