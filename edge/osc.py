@@ -38,6 +38,7 @@ log = logging.getLogger("edge.osc")
 BRIDGES_TOPIC = "edge/bridges"
 DEFAULT_TARGET = ("127.0.0.1", 9000)
 OSCJSON = "_oscjson._tcp.local."
+CATCH_UP = 6  # ticks (0.1 s at 60 Hz) of a stalled send loop sent late rather than dropped
 
 
 @dataclass(frozen=True)
@@ -217,9 +218,8 @@ class Bridge:
         self.push(fr, time.monotonic())
 
     def push(self, fr: frame.Frame, now: float) -> None:
-        """Take one corrected frame: solve the rig, pick the body, keep its pose."""
-        rf = self.rig.update(fr)
-        if rf is None:
+        """Take one corrected frame: pick the body, solve its rig, keep its pose."""
+        if not rig.supports(fr.topology):
             return
         live = {b.id: b for b in fr.bodies if b.xyz is not None}
         with self.lock:
@@ -229,11 +229,13 @@ class Bridge:
             with self.lock:
                 self.pose = None
             return
-        rb = next(b for b in rf.bodies if b.id == chosen)
-        if rb.rot is None:
+        body = live[chosen]
+        rf = self.rig.update(frame.Frame(fr.seq, fr.t, (body,), fr.extra))  # this body only
+        if rf is None or rf.bodies[0].rot is None:
             return
-        xyz = live[chosen].xyz
-        assert xyz is not None
+        rb = rf.bodies[0]
+        xyz = body.xyz
+        assert xyz is not None and rb.rot is not None
         g = rig.world(rig.table(), rb.rot[None])[0]
         with self.lock:
             self.pose = Pose(now, chosen, xyz, g)
@@ -321,7 +323,8 @@ class Bridge:
                 except OSError as exc:  # an unreachable target: keep going
                     log.debug("OSC send failed: %s", exc)
                 service.watchdog()
-                k = max(k + 1, int((now - start) * self.opts.rate) + 1)  # skip, never burst
+                # a short stall (≤ CATCH_UP ticks) is made up at once, a longer one skipped
+                k = max(k + 1, int((now - start) * self.opts.rate) + 1 - CATCH_UP)
                 if now >= status_due:
                     self.sent_hz = (self.counts["sent"] - window[1]) / (now - window[0])
                     window = (now, self.counts["sent"])
