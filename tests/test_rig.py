@@ -175,7 +175,7 @@ def _tpose(rotation: np.ndarray | None = None) -> np.ndarray:
         put(f"Wrist{side}", f"Elbow{side}", (0.25 * s, 0, 0))
         put(f"Hand{side}", f"Wrist{side}", (0.08 * s, 0, 0))
         put(f"HandTip{side}", f"Hand{side}", (0.05 * s, 0, 0))
-        put(f"Thumb{side}", f"Wrist{side}", (0.03 * s, 0, -0.04))
+        put(f"Thumb{side}", f"Wrist{side}", (0, 0, -0.04))
         put(f"Hip{side}", "SpineBase", (0.09 * s, 0, 0))
         put(f"Knee{side}", f"Hip{side}", (0, -0.42, 0))
         put(f"Ankle{side}", f"Knee{side}", (0, -0.40, 0))

@@ -10,8 +10,8 @@
 Every bone of ``rig.NAMES`` appears once per tracked body, in any order. ``q`` is the bone's
 rotation relative to its parent (Hips: to the camera frame), ``length`` the head → tail
 distance (m), ``state`` the worst joint state of the bone (T, F, I, E). The bones whose head is
-not their parent's tail (Hips, LeftShoulder, RightShoulder, LeftUpperLeg, RightUpperLeg) carry
-the head's offset in the parent's frame (m); the Hips' offset is the hips' position.
+not their parent's tail (Hips, the shoulders, the thumbs, the upper legs: ``rig.Table.offset``)
+carry the head's offset in the parent's frame (m); the Hips' offset is the hips' position.
 """
 
 from __future__ import annotations

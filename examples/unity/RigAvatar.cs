@@ -27,11 +27,18 @@ public class RigAvatar : MonoBehaviour
     public static readonly string[] BoneNames = {
         "Hips", "Spine", "Chest", "Neck", "Head",
         "LeftShoulder", "LeftUpperArm", "LeftLowerArm", "LeftHand",
+        "LeftThumbProximal", "LeftMiddleProximal",
         "RightShoulder", "RightUpperArm", "RightLowerArm", "RightHand",
+        "RightThumbProximal", "RightMiddleProximal",
         "LeftUpperLeg", "LeftLowerLeg", "LeftFoot",
         "RightUpperLeg", "RightLowerLeg", "RightFoot",
     };
-    static readonly int[] Parent = { -1, 0, 1, 2, 3, 2, 5, 6, 7, 2, 9, 10, 11, 0, 13, 14, 0, 16, 17 };
+    static readonly int[] Parent = {
+        -1, 0, 1, 2, 3, 2, 5, 6, 7, 8, 8, 2, 11, 12, 13, 14, 14, 0, 17, 18, 0, 20, 21 };
+    // the finger bones: their rest (thumb straight forward) is not a relaxed hand's
+    static readonly bool[] Finger = {
+        false, false, false, false, false, false, false, false, false, true, true,
+        false, false, false, false, true, true, false, false, false, false, false, false };
 
     [Header("Broker (the edge appliance)")]
     public string host = "edge.local";
@@ -48,6 +55,8 @@ public class RigAvatar : MonoBehaviour
     public string bodyId = "";
     [Tooltip("Move the hips to the tracked position (off: rotations only, the avatar stays put).")]
     public bool moveHips = true;
+    [Tooltip("Also turn the thumb and middle-finger proximal bones (their rest is approximate).")]
+    public bool driveFingers = false;
 
     public int FramesReceived { get; private set; }
     public string FollowedBody { get; private set; } = "";
@@ -120,7 +129,8 @@ public class RigAvatar : MonoBehaviour
         for (int b = 0; b < BoneNames.Length; b++)
         {
             world[b] = Parent[b] < 0 ? local[b] : world[Parent[b]] * local[b];
-            if (bones[b] != null) bones[b].rotation = sensorOrigin.rotation * world[b] * rest[b];
+            if (bones[b] != null && (driveFingers || !Finger[b]))
+                bones[b].rotation = sensorOrigin.rotation * world[b] * rest[b];
         }
         if (moveHips && bones[0] != null) bones[0].position = sensorOrigin.TransformPoint(hips);
     }
