@@ -247,18 +247,25 @@ def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
     step = np.inf if dt is None else max_twist_speed * np.clip(dt, 0.0, 0.25)
     lim = np.where(has_prev, step, np.inf)[:, None]
     limit = tab.limit[cb][None, :, None]
+    gated = np.flatnonzero(tab.limit[cb] < np.pi)  # cue bones whose cues can be refused
+    all_prev = bool(has_prev.all())
     cue_parent = tab.parent[cb]
     rooted = (cue_parent < 0)[None, :, None]
 
     def cued(hp: Arr) -> Arr:
         """The cue bones' rotations, given their parents' (``hp``, for the gate and, on a
         body's first frame, the fallback)."""
-        ref = quat.mul(quat.arc(quat.rotate(hp, ac), dc), hp)  # the parent's, swung onto d
-        hc = np.where(has_prev[:, None, None], hold[:, cb], ref)
+        # the parent's rotation swung onto d: the gate's reference, and the first frame's hold;
+        # with every body past its first frame only the gated bones need it
+        sel = slice(None) if not all_prev else gated
+        ref = quat.mul(quat.arc(quat.rotate(hp[:, sel], ac[:, sel]), dc[:, sel]), hp[:, sel])
+        hc = hold[:, cb] if all_prev else np.where(has_prev[:, None, None], hold[:, cb], ref)
         cue_q = quat.align(cue_raw, hc[:, :, None])
         # the gate: a cue too far in twist from the parent's swing is ignored
-        off = np.abs(quat.twist_angle(quat.mul(cue_q, quat.conj(ref)[:, :, None]), dd))
-        cf = np.where(off <= limit, conf, 0.0)
+        off = np.abs(quat.twist_angle(quat.mul(cue_q[:, sel], quat.conj(ref)[:, :, None]),
+                                      dd[:, sel]))
+        cf = conf.copy()
+        cf[:, sel] = np.where(off <= limit[:, sel], conf[:, sel], 0.0)
         # priority blend: cue k takes its confidence of what earlier cues left (times α);
         # the hold keeps the rest
         total = np.zeros_like(hc)
