@@ -339,7 +339,7 @@ class Daemon:
         if not rc.enabled:
             return
         if s.rigger is None:
-            s.rigger = rig.Rig(out.topology, rc.max_twist_speed, rc.twist_smoothing)
+            s.rigger = rig.Rig(rc.max_twist_speed, rc.twist_smoothing)
         try:
             rf = s.rigger.update(out)
         except Exception as exc:  # a rig bug must not take the corrected stream down

@@ -399,7 +399,6 @@ class Rig:
     """Rig frames from corrected frames, keeping each body's last rotations (hold, sign and
     speed continuity). ``update`` is the only entry point; bodies absent or lost are forgotten."""
 
-    topo: str = "kinect_v2"
     max_twist_speed: float = 20.0
     twist_smoothing: float = 0.03
     state: dict[str, tuple[float, Arr, Arr]] = field(default_factory=dict)
