@@ -327,3 +327,54 @@ def test_bridge_without_an_account_on_a_broker_with_accounts(
         pub.loop_stop()
         pub.disconnect()
         d.stop()
+
+
+class Sink:
+    """Stands in for python-osc's client: keeps what would be sent."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, list[float]]] = []
+
+    def send_message(self, address: str, values: list[float]) -> None:
+        self.sent.append((address, values))
+
+
+def _standing(dx: float, bid: str) -> frame.Body:
+    """A tracked body from the bundled recording, moved ``dx`` m along x."""
+    from edge.core import recording
+
+    rec = next(iter(recording.read(Path(__file__).parent / "data"
+                                   / "Ges01_wavehand.corrected.jsonl")))
+    b = frame.parse(rec.payload).bodies[0]
+    assert b.xyz is not None and b.state is not None
+    return frame.Body(bid, b.xyz + np.array([dx, 0.0, 0.0]), b.state)
+
+
+def test_bridge_follows_the_nearest_or_the_named_body_and_lets_go() -> None:
+    from edge import osc as bridge
+
+    near, far = _standing(0.0, "near"), _standing(1.5, "far")
+    opts = bridge.Options(calibrate=0.1, kinds=("hip", "feet"))
+    b = bridge.Bridge(config.Mqtt(), opts, ("127.0.0.1", 9), sender=Sink())
+    for k in range(12):
+        b.push(frame.Frame(k, k / 60, (far, near)), time.monotonic())
+    assert b.pose is not None and b.pose.body == "near" and b.space is not None
+    b.push(frame.Frame(12, 12 / 60, (_standing(-2.0, "nearer"), far, near)), time.monotonic())
+    assert b.pose is not None and b.pose.body == "near"  # kept while it stays
+    assert b.send(time.monotonic())
+    sink = b.sender
+    assert isinstance(sink, Sink)
+    assert {a for a, _ in sink.sent} == {f"/tracking/trackers/{n}/{k}"
+                                         for n in ("1", "3", "4", "head")
+                                         for k in ("position", "rotation")}
+    b.push(frame.Frame(13, 13 / 60, (frame.Body("near"), far)), time.monotonic())
+    assert b.pose is not None and b.pose.body == "far"  # lost: the next nearest
+    b.push(frame.Frame(14, 14 / 60, ()), time.monotonic())
+    assert b.pose is None and not b.send(time.monotonic())  # nobody: nothing sent
+
+    named = bridge.Bridge(config.Mqtt(), bridge.Options(body="far"), ("127.0.0.1", 9),
+                          sender=Sink())
+    named.push(frame.Frame(1, 0.0, (near, far)), time.monotonic())
+    assert named.pose is not None and named.pose.body == "far"
+    named.push(frame.Frame(2, 1 / 60, (near,)), time.monotonic())
+    assert named.pose is None
