@@ -30,7 +30,7 @@ KINDS: dict[str, tuple[tuple[str, str, str], ...]] = {
     "chest": (("2", "Chest", "SpineShoulder"),),
     "feet": (("3", "LeftFoot", "AnkleLeft"), ("4", "RightFoot", "AnkleRight")),
     "knees": (("5", "LeftLowerLeg", "KneeLeft"), ("6", "RightLowerLeg", "KneeRight")),
-    "elbows": (("7", "LeftLowerArm", "ElbowLeft"), ("8", "RightLowerArm", "ElbowRight")),
+    "elbows": (("7", "LeftUpperArm", "ElbowLeft"), ("8", "RightUpperArm", "ElbowRight")),
 }
 HEAD = ("head", "Head", "Head")
 DEFAULT_KINDS = ("hip", "chest", "feet", "knees", "elbows")
