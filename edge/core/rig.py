@@ -165,6 +165,7 @@ def table(topo_name: str = "kinect_v2") -> Table:
     )
 
 
+@cache
 def supports(topo_name: str) -> bool:
     """Whether the topology has every joint the bone table names."""
     try:
