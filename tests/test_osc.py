@@ -164,6 +164,7 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
             proc.wait()
 
 
+@pytest.mark.slow
 def test_bridge_sends_vrchat_trackers(amqtt_broker: BrokerProcess, osc: OscServer,
                                       tmp_path: Path, mqtt_client: Callable[..., PahoClient]
                                       ) -> None:
@@ -200,6 +201,7 @@ def test_bridge_sends_vrchat_trackers(amqtt_broker: BrokerProcess, osc: OscServe
         d.stop()
 
 
+@pytest.mark.slow
 def test_bridge_survives_the_body_leaving_and_a_broker_restart(
         amqtt_broker: BrokerProcess, osc: OscServer, tmp_path: Path,
         mqtt_client: Callable[..., PahoClient]) -> None:
