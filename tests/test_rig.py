@@ -415,3 +415,30 @@ def test_a_flexed_wrist_does_not_twist_the_forearm() -> None:
     assert abs(np.degrees(roll)) < 1e-3
     hand = rf.bodies[0].rot[rig.NAMES.index("LeftHand")]
     assert np.degrees(quat.angle(hand, flex)) < 1e-3  # the flexion is the hand's own
+
+
+@pytest.mark.parametrize("source", ["Ges05_demopoint.csv", "simulated"])
+def test_the_one_body_float_path_agrees_with_the_array_path(source: str) -> None:
+    from edge.core import rigone
+
+    if source == "simulated":
+        spec = report.ClipSpec(EXCERPT, 2, simulate.Scene(azimuth=30.0), 0.0, 3.0)
+        frames = _corrected(report.simulate_clip(spec).records)
+    else:
+        frames = _corrected(list(importers.laban(DATA / source)))
+    prev_a: np.ndarray | None = None
+    prev_f: list[tuple[float, float, float, float]] | None = None
+    t0, n = 0.0, 0
+    for fr in frames:
+        body = next((b for b in fr.bodies if b.xyz is not None), None)
+        if body is None or body.xyz is None:
+            prev_a = prev_f = None
+            continue
+        dt = fr.t - t0
+        g_a = rig.solve(TAB, body.xyz[None], None if prev_a is None else prev_a[None],
+                        np.array([dt]), 20.0, 0.03)[0]
+        g_f = np.array(rigone.solve(TAB, body.xyz.tolist(), prev_f, dt, 20.0, 0.03))
+        np.testing.assert_allclose(g_f, g_a, atol=1e-9)
+        prev_a, prev_f, t0 = g_a, [tuple(q) for q in g_f.tolist()], fr.t
+        n += 1
+    assert n > 150

@@ -34,7 +34,7 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
-from edge.core import frame, quat, topology
+from edge.core import frame, quat, rigone, topology
 
 Arr = npt.NDArray[np.float64]
 
@@ -422,7 +422,12 @@ class Rig:
                 st = self.state.get(b.id)
                 if st is not None and abs(fr.t - st[0]) < 1.0:  # a stalled clock too
                     dt[i], prev[i], prev_local[i] = max(fr.t - st[0], 0.0), st[1], st[2]
-            g = solve(tab, xyz, prev, dt, self.max_twist_speed, self.twist_smoothing)
+            if nb == 1:  # plain floats: numpy's call overhead is most of one body's cost
+                p0 = prev[0].tolist() if np.isfinite(prev[0, 0, 0]) else None
+                g = np.array([rigone.solve(tab, xyz[0].tolist(), p0, float(dt[0]),
+                                           self.max_twist_speed, self.twist_smoothing)])
+            else:
+                g = solve(tab, xyz, prev, dt, self.max_twist_speed, self.twist_smoothing)
             q = local(tab, g)
             # sign continuity: nearest the last frame's, else w >= 0
             q = np.where(np.isfinite(prev_local[..., :1]), quat.align(q, prev_local),
