@@ -442,3 +442,20 @@ def test_the_one_body_float_path_agrees_with_the_array_path(source: str) -> None
         prev_a, prev_f, t0 = g_a, [tuple(q) for q in g_f.tolist()], fr.t
         n += 1
     assert n > 150
+
+
+def test_many_bodies_take_the_array_path_and_agree_with_one() -> None:
+    frames = _corrected(list(importers.laban(DATA / "Ges03_drawlines.csv")))[:120]
+    many, one = rig.Rig(), rig.Rig()
+    for fr in frames:
+        body = next((b for b in fr.bodies if b.xyz is not None), None)
+        if body is None:
+            continue
+        crowd = tuple(frame.Body(str(i), body.xyz, body.state)
+                      for i in range(rig.FLOAT_BODIES + 2))
+        a = many.update(frame.Frame(fr.seq, fr.t, crowd))
+        b = one.update(frame.Frame(fr.seq, fr.t, (crowd[0],)))
+        assert a is not None and b is not None
+        for rb in a.bodies:
+            assert rb.rot is not None and b.bodies[0].rot is not None
+            np.testing.assert_allclose(rb.rot, b.bodies[0].rot, atol=1e-9)

@@ -90,6 +90,7 @@ BONES: tuple[tuple[str, str, str, str, str, float,
 )
 NAMES: tuple[str, ...] = tuple(b[0] for b in BONES)
 MAX_CUES = 2
+FLOAT_BODIES = 4  # up to this many bodies a frame, rigone's plain floats beat the array path
 
 
 @dataclass(frozen=True, eq=False)
@@ -422,10 +423,11 @@ class Rig:
                 st = self.state.get(b.id)
                 if st is not None and abs(fr.t - st[0]) < 1.0:  # a stalled clock too
                     dt[i], prev[i], prev_local[i] = max(fr.t - st[0], 0.0), st[1], st[2]
-            if nb == 1:  # plain floats: numpy's call overhead is most of one body's cost
-                p0 = prev[0].tolist() if np.isfinite(prev[0, 0, 0]) else None
-                g = np.array([rigone.solve(tab, xyz[0].tolist(), p0, float(dt[0]),
-                                           self.max_twist_speed, self.twist_smoothing)])
+            if nb <= FLOAT_BODIES:  # plain floats: numpy's call overhead is most of the cost
+                g = np.array([rigone.solve(tab, xyz[i].tolist(),
+                                           prev[i].tolist() if np.isfinite(prev[i, 0, 0])
+                                           else None, float(dt[i]), self.max_twist_speed,
+                                           self.twist_smoothing) for i in range(nb)])
             else:
                 g = solve(tab, xyz, prev, dt, self.max_twist_speed, self.twist_smoothing)
             q = local(tab, g)
