@@ -95,7 +95,8 @@ def fetch(cfg: config.Mqtt, timeout: float = 2.0) -> Snapshot:
 
     client = _connect(cfg, "status", timeout)
     client.on_message = on_message
-    client.subscribe([(INFO_TOPIC, 0), (STATUS_TOPIC, 0), (SYS_CLIENTS, 0), (BRIDGES, 0)])
+    # the bridges first: their retained entries then arrive before info and status do
+    client.subscribe([(BRIDGES, 0), (INFO_TOPIC, 0), (STATUS_TOPIC, 0), (SYS_CLIENTS, 0)])
     done.wait(timeout)
     time.sleep(0.05)  # let $SYS, if the broker has it, arrive with the retained pair
     client.loop_stop()
