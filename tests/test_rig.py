@@ -418,28 +418,32 @@ def test_a_flexed_wrist_does_not_twist_the_forearm() -> None:
 
 
 @pytest.mark.parametrize("source", ["Ges05_demopoint.csv", "simulated"])
-def test_the_one_body_float_path_agrees_with_the_array_path(source: str) -> None:
-    from edge.core import rigone
+def test_the_array_path_agrees_with_the_step_by_step_reference(source: str) -> None:
+    """tests/rigref.py is the first, plain-float, quaternion-by-quaternion version of the solve;
+    Rig's frame-based arrays must give the same global rotations (up to the quaternion's sign,
+    which is not on the wire), through first frames, holds and lost bodies."""
+    import rigref
 
     if source == "simulated":
         spec = report.ClipSpec(EXCERPT, 2, simulate.Scene(azimuth=30.0), 0.0, 3.0)
         frames = _corrected(report.simulate_clip(spec).records)
     else:
         frames = _corrected(list(importers.laban(DATA / source)))
-    prev_a: np.ndarray | None = None
+    r = rig.Rig()
     prev_f: list[tuple[float, float, float, float]] | None = None
     t0, n = 0.0, 0
     for fr in frames:
         body = next((b for b in fr.bodies if b.xyz is not None), None)
         if body is None or body.xyz is None:
-            prev_a = prev_f = None
+            prev_f = None
+            r.update(frame.Frame(fr.seq, fr.t, ()))
             continue
-        dt = fr.t - t0
-        g_a = rig.solve(TAB, body.xyz[None], None if prev_a is None else prev_a[None],
-                        np.array([dt]), 20.0, 0.03)[0]
-        g_f = np.array(rigone.solve(TAB, body.xyz.tolist(), prev_f, dt, 20.0, 0.03))
-        np.testing.assert_allclose(g_f, g_a, atol=1e-9)
-        prev_a, prev_f, t0 = g_a, [tuple(q) for q in g_f.tolist()], fr.t
+        rf = r.update(frame.Frame(fr.seq, fr.t, (body,)))
+        assert rf is not None and rf.bodies[0].rot is not None
+        g_a = rig.world(TAB, rf.bodies[0].rot[None])[0]
+        g_f = np.array(rigref.solve(TAB, body.xyz.tolist(), prev_f, fr.t - t0, 20.0, 0.03))
+        np.testing.assert_allclose(quat.align(g_a, g_f), g_f, atol=1e-9)
+        prev_f, t0 = [tuple(q) for q in g_f.tolist()], fr.t
         n += 1
     assert n > 150
 
@@ -452,10 +456,32 @@ def test_many_bodies_take_the_array_path_and_agree_with_one() -> None:
         if body is None:
             continue
         crowd = tuple(frame.Body(str(i), body.xyz, body.state)
-                      for i in range(rig.FLOAT_BODIES + 2))
+                      for i in range(6))
         a = many.update(frame.Frame(fr.seq, fr.t, crowd))
         b = one.update(frame.Frame(fr.seq, fr.t, (crowd[0],)))
         assert a is not None and b is not None
         for rb in a.bodies:
             assert rb.rot is not None and b.bodies[0].rot is not None
             np.testing.assert_allclose(rb.rot, b.bodies[0].rot, atol=1e-9)
+
+
+def test_rig1_text_is_pythons_formatting_written_in_one_go() -> None:
+    """rigframe.serialize writes every number with fixed.render: the text Python's formatting
+    gives, but for a zero's sign; a number too wide or not finite takes Python's path."""
+    frames = _corrected(list(importers.laban(DATA / "Ges06_chickenwing.csv")))[:80]
+    r = rig.Rig()
+    n = 0
+    for fr in frames:
+        rf = r.update(frame.Frame(fr.seq, fr.t, (*fr.bodies, frame.Body("gone"))))
+        assert rf is not None
+        slow = rigframe._serialize_slow(rf).decode().replace("-0.0000 ", "0.0000 ")
+        slow = slow.replace("-0.000000 ", "0.000000 ").replace("-0.0000\n", "0.0000\n")
+        assert rigframe.serialize(rf).decode() == slow
+        n += len(rf.bodies)
+    assert n > 80
+    body = rf.bodies[0]
+    assert body.rot is not None and body.length is not None and body.offset is not None
+    far = rig.RigFrame(1, 0.0, (rig.RigBody("x", body.rot, body.length, body.offset + 1e4,
+                                            body.state),))
+    assert rigframe.serialize(far) == rigframe._serialize_slow(far)
+    assert rigframe.parse(rigframe.serialize(far)).bodies[0].offset[0, 2] > 1e4

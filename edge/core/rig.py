@@ -34,7 +34,7 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
-from edge.core import frame, quat, rigone, topology
+from edge.core import frame, quat, rigsolve, topology
 
 Arr = npt.NDArray[np.float64]
 
@@ -90,7 +90,6 @@ BONES: tuple[tuple[str, str, str, str, str, float,
 )
 NAMES: tuple[str, ...] = tuple(b[0] for b in BONES)
 MAX_CUES = 2
-FLOAT_BODIES = 4  # up to this many bodies a frame, rigone's plain floats beat the array path
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,158 +175,6 @@ def supports(topo_name: str) -> bool:
     return True
 
 
-def _norm(v: Arr) -> Arr:
-    out: Arr = np.sqrt(np.einsum("...i,...i->...", v, v))
-    return out
-
-
-def _unit(v: Arr) -> tuple[Arr, Arr]:
-    n = _norm(v)
-    return v / np.maximum(n, 1e-12)[..., None], n
-
-
-def _smoothstep(x: Arr) -> Arr:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)  # 3x² − 2x³
-
-
-def _frame_quat(d: Arr, s: Arr, a: Arr, c: Arr) -> Arr:
-    """The rotation taking rest axes (a, c ⊥ a) onto live axes (d, s ⊥ d), all unit: the arc
-    a → d, then the twist about d that turns the arc's image of c onto s,
-    ``θ = atan2(((q₁c) × s)·d, (q₁c)·s)``."""
-    q1 = quat.arc(a, d)
-    c1 = quat.rotate(q1, c)
-    theta = np.arctan2(np.einsum("...i,...i->...", quat.cross(c1, s), d),
-                       np.einsum("...i,...i->...", c1, s))
-    return quat.mul(quat.about(d, theta), q1)
-
-
-def solve(tab: Table, xyz: Arr, prev: Arr | None = None, dt: Arr | None = None,
-          max_twist_speed: float = 20.0, twist_smoothing: float = 0.03) -> Arr:
-    """Global bone rotations ``(N, B, 4)`` for joint positions ``xyz (N, J, 3)`` (metres).
-
-    ``prev (N, B, 4)``: the previous frame's global rotations (NaN rows: no previous frame), for
-    the hold and the twist-speed limit; ``dt (N,)`` s since it. ``max_twist_speed`` rad/s;
-    ``twist_smoothing`` τ (s) of the one-pole low-pass on the cues' twist (0: none).
-
-    Bones with cues are solved all at once (their hold needs no parent); the bones without
-    cues then take their parent's rotation swung onto their direction, level by level.
-    """
-    nb = xyz.shape[0]
-    b = len(NAMES)
-    has_prev = np.zeros(nb, dtype=bool) if prev is None else np.isfinite(prev[:, 0, 0])
-    tail = np.where(tab.tail >= 0, tab.tail, tab.head)
-    d, length = _unit(xyz[:, tail] - xyz[:, tab.head])  # (N, B, 3) live directions, (N, B)
-    a = np.broadcast_to(tab.rest, d.shape)
-    # the hold: last frame's rotation swung onto today's direction (first frame: the rest's)
-    ident = np.zeros((nb, b, 4))
-    ident[..., 0] = 1.0
-    pv = ident if prev is None else np.where(has_prev[:, None, None], prev, ident)
-    hold = quat.mul(quat.arc(quat.rotate(pv, a), d), pv)
-    # -- bones with cues, all at once: the candidates from the cues ---------------------
-    cb = tab.cued
-    dc, ac = d[:, cb], a[:, cb]
-    v = xyz[:, tab.cue_to[cb]] - xyz[:, tab.cue_from[cb]]  # (N, K, C, 3)
-    has_axis = tab.cue_axis[cb] >= 0
-    if has_axis.any():  # v − (v·h) h, h the unit vector from → axis joint
-        h, _ = _unit(xyz[:, np.maximum(tab.cue_axis[cb], 0)] - xyz[:, tab.cue_from[cb]])
-        v = np.where(has_axis[..., None], v - np.sum(v * h, -1, keepdims=True) * h, v)
-    dd = np.broadcast_to(dc[:, :, None], v.shape)
-    s = v - np.sum(v * dd, -1, keepdims=True) * dd  # s = v − (v·d) d
-    s_unit, s_norm = _unit(s)
-    sin = s_norm / np.maximum(_norm(v), 1e-9)
-    conf = _smoothstep((sin - tab.cue_lo[cb]) / (tab.cue_hi[cb] - tab.cue_lo[cb]))
-    conf = np.where(s_norm > 1e-4, conf * tab.cue_share[cb], 0.0)
-    conf = np.where((length[:, cb] > 1e-6)[..., None], conf, 0.0)
-    cue_raw = _frame_quat(dd, s_unit, np.broadcast_to(ac[:, :, None], v.shape),
-                          np.broadcast_to(tab.cue_rest[cb], v.shape))
-    # smoothing gain α = 1 − exp(−dt/τ), and the largest twist this frame
-    gain = np.ones((nb, 1))
-    if dt is not None and twist_smoothing > 0:
-        gain = np.where(has_prev, 1.0 - np.exp(-np.clip(dt, 0.0, 1.0) / twist_smoothing),
-                        1.0)[:, None]
-    step = np.inf if dt is None else max_twist_speed * np.clip(dt, 0.0, 0.25)
-    lim = np.where(has_prev, step, np.inf)[:, None]
-    limit = tab.limit[cb][None, :, None]
-    gated = np.flatnonzero(tab.limit[cb] < np.pi)  # cue bones whose cues can be refused
-    all_prev = bool(has_prev.all())
-    cue_parent = tab.parent[cb]
-    rooted = (cue_parent < 0)[None, :, None]
-
-    def cued(hp: Arr) -> Arr:
-        """The cue bones' rotations, given their parents' (``hp``, for the gate and, on a
-        body's first frame, the fallback)."""
-        # the parent's rotation swung onto d: the gate's reference, and the first frame's hold;
-        # with every body past its first frame only the gated bones need it
-        sel = slice(None) if not all_prev else gated
-        ref = quat.mul(quat.arc(quat.rotate(hp[:, sel], ac[:, sel]), dc[:, sel]), hp[:, sel])
-        hc = hold[:, cb] if all_prev else np.where(has_prev[:, None, None], hold[:, cb], ref)
-        cue_q = quat.align(cue_raw, hc[:, :, None])
-        # the gate: a cue too far in twist from the parent's swing is ignored
-        off = np.abs(quat.twist_angle(quat.mul(cue_q[:, sel], quat.conj(ref)[:, :, None]),
-                                      dd[:, sel]))
-        cf = conf.copy()
-        cf[:, sel] = np.where(off <= limit[:, sel], conf[:, sel], 0.0)
-        # priority blend: cue k takes its confidence of what earlier cues left (times α);
-        # the hold keeps the rest
-        total = np.zeros_like(hc)
-        left = np.ones(dc.shape[:-1])
-        for k in range(MAX_CUES):
-            w = cf[:, :, k] * left
-            total += (gain * w)[..., None] * cue_q[:, :, k]
-            left = left - w
-        total += (1.0 - gain * (1.0 - left))[..., None] * hc
-        q = np.where(_norm(total)[..., None] > 0.3,
-                     quat.normalize(total), hc)
-        # the twist speed limit: turn from the hold by at most max_twist_speed·dt about d
-        tw = quat.twist_angle(quat.mul(q, quat.conj(hc)), dc)
-        q = np.where((np.abs(tw) > lim)[..., None],
-                     quat.mul(quat.about(dc, np.clip(tw, -lim, lim)), hc), q)
-        return quat.align(q, hc)
-
-    def swing(g: Arr) -> None:
-        """The bones without cues: the parent's rotation swung onto the bone, in place."""
-        for lvl in tab.swing_levels:
-            gp = g[:, tab.parent[lvl]]
-            pa = quat.rotate(gp, a[:, lvl])
-            short = (length[:, lvl] < 1e-6) | (tab.tail[lvl] < 0)[None, :]
-            dl = np.where(short[..., None], pa, d[:, lvl])
-            g[:, lvl] = quat.align(quat.mul(quat.arc(pa, dl), gp), hold[:, lvl])
-
-    # parents: last frame's, swung (a body's first frame: the rest's, then twice refined
-    # from this frame's own solution, so a cue bone's fallback sits on its solved parent)
-    g = ident.copy()
-    hp = np.where(rooted, ident[:, cb], hold[:, np.maximum(cue_parent, 0)])
-    g[:, cb] = cued(hp)
-    swing(g)
-    for _ in range(0 if has_prev.all() else 2):
-        solved = np.where(has_prev[:, None, None], hold[:, np.maximum(cue_parent, 0)],
-                          g[:, np.maximum(cue_parent, 0)])
-        g[:, cb] = cued(np.where(rooted, ident[:, cb], solved))
-        swing(g)
-    return g
-
-
-def local(tab: Table, g: Arr) -> Arr:
-    """Local rotations ``q_b = G_p* ⊗ G_b`` (Hips: its global rotation), ``(N, B, 4)``."""
-    gp = np.where((tab.parent >= 0)[None, :, None], g[:, np.maximum(tab.parent, 0)],
-                  np.array([1.0, 0.0, 0.0, 0.0]))
-    return quat.mul(quat.conj(gp), g)
-
-
-def measure(tab: Table, xyz: Arr, g: Arr) -> tuple[Arr, Arr]:
-    """Per-frame bone lengths ``(N, B)`` (0 for Head) and head offsets ``(N, B, 3)`` in the
-    parent's frame (Hips: its position in camera space; zero for chain bones)."""
-    tail = np.where(tab.tail >= 0, tab.tail, tab.head)
-    length = np.linalg.norm(xyz[:, tail] - xyz[:, tab.head], axis=-1)
-    par = np.maximum(tab.parent, 0)
-    rel = xyz[:, tab.head] - np.where((tab.parent >= 0)[None, :, None],
-                                      xyz[:, tab.head[par]], 0.0)
-    gp = np.where((tab.parent >= 0)[None, :, None], g[:, par], np.array([1.0, 0.0, 0.0, 0.0]))
-    off = quat.rotate(quat.conj(gp), rel)  # offset = G_pᵀ (head − head_p)
-    return length, np.where(tab.offset[None, :, None], off, 0.0)
-
-
 def fk(tab: Table, rot: Arr, length: Arr, offset: Arr) -> Arr:
     """Forward kinematics: joint positions ``(N, J, 3)`` from local rotations ``(N, B, 4)``,
     lengths ``(N, B)`` and offsets ``(N, B, 3)``. Joints no bone reaches are NaN."""
@@ -383,27 +230,54 @@ class RigBody:
 
 @dataclass(frozen=True, eq=False)
 class RigFrame:
-    """One RIG/1 message: all bodies of one corrected frame (``extra``: header keys)."""
+    """One RIG/1 message: all bodies of one corrected frame (``extra``: header keys).
+
+    ``pose (L, B, 8)`` (rot, length, offset) and ``states (L, B)``, when set, are the tracked
+    bodies' numbers stacked in body order, as ``Rig.update`` makes them: the serialiser's input.
+    """
 
     seq: int
     t: float
     bodies: tuple[RigBody, ...] = ()
     extra: dict[str, str] = field(default_factory=dict)
+    pose: Arr | None = field(default=None, repr=False)
+    states: npt.NDArray[np.int8] | None = field(default=None, repr=False)
 
 
 # worst first: a bone is as good as its worst joint (estimated < inferred < fitted < tracked)
 _RANK = np.array([0, 2, 4, 3, 1], dtype=np.int8)  # rank of N, I, T, F, E
 _BY_RANK = np.array([frame.N, frame.E, frame.I, frame.F, frame.T], dtype=np.int8)
+_NO_SIGN = np.zeros((0, 0, 4))
 
 
 @dataclass
 class Rig:
-    """Rig frames from corrected frames, keeping each body's last rotations (hold, sign and
-    speed continuity). ``update`` is the only entry point; bodies absent or lost are forgotten."""
+    """Rig frames from corrected frames, keeping each body's last frames (hold, sign and speed
+    continuity). ``update`` is the only entry point; bodies absent or lost are forgotten.
+
+    The last frame's bodies are kept stacked (``state``: body id → row), so a frame with the
+    same bodies as the last one costs no per-body work but making its RigBody views.
+    """
 
     max_twist_speed: float = 20.0
     twist_smoothing: float = 0.03
-    state: dict[str, tuple[float, Arr, Arr]] = field(default_factory=dict)
+    state: dict[str, int] = field(default_factory=dict)
+    _ids: tuple[str, ...] = ()
+    _t: Arr = field(default_factory=lambda: np.zeros(0))
+    _frames: Arr = field(default_factory=lambda: np.zeros((0, 0, 2, 3)))
+    _rot: Arr = field(default_factory=lambda: _NO_SIGN)
+
+    def _previous(self, ids: tuple[str, ...], b: int) -> tuple[Arr, Arr, Arr]:
+        """The last frame's time, frames and local rotations for ``ids`` (NaN time: none)."""
+        if ids == self._ids:
+            return self._t, self._frames, self._rot
+        n = len(ids)
+        t, frames, rot = np.full(n, np.nan), np.zeros((n, b, 2, 3)), np.zeros((n, b, 4))
+        for i, bid in enumerate(ids):
+            row = self.state.get(bid)
+            if row is not None:
+                t[i], frames[i], rot[i] = self._t[row], self._frames[row], self._rot[row]
+        return t, frames, rot
 
     def update(self, fr: frame.Frame) -> RigFrame | None:
         """The rig of one corrected frame, or None when its topology lacks a rig joint."""
@@ -411,38 +285,40 @@ class Rig:
             return None
         tab = table(fr.topology)
         live = [b for b in fr.bodies if b.xyz is not None and b.state is not None]
-        out: dict[str, RigBody] = {b.id: RigBody(b.id) for b in fr.bodies if b.lost}
-        keep: dict[str, tuple[float, Arr, Arr]] = {}
-        if live:
-            xyz = np.stack([b.xyz for b in live if b.xyz is not None])
-            nb = len(live)
-            prev = np.full((nb, len(NAMES), 4), np.nan)
-            prev_local = np.full_like(prev, np.nan)
-            dt = np.zeros(nb)
-            for i, b in enumerate(live):
-                st = self.state.get(b.id)
-                if st is not None and abs(fr.t - st[0]) < 1.0:  # a stalled clock too
-                    dt[i], prev[i], prev_local[i] = max(fr.t - st[0], 0.0), st[1], st[2]
-            if nb <= FLOAT_BODIES:  # plain floats: numpy's call overhead is most of the cost
-                g = np.array([rigone.solve(tab, xyz[i].tolist(),
-                                           prev[i].tolist() if np.isfinite(prev[i, 0, 0])
-                                           else None, float(dt[i]), self.max_twist_speed,
-                                           self.twist_smoothing) for i in range(nb)])
-            else:
-                g = solve(tab, xyz, prev, dt, self.max_twist_speed, self.twist_smoothing)
-            q = local(tab, g)
-            # sign continuity: nearest the last frame's, else w >= 0
-            q = np.where(np.isfinite(prev_local[..., :1]), quat.align(q, prev_local),
-                         np.where(q[..., :1] < 0, -q, q))
-            length, offset = measure(tab, xyz, g)
-            states = np.stack([b.state for b in live if b.state is not None])
-            rank = _RANK[states]
-            tails = np.where(tab.tail >= 0, tab.tail, tab.head)
-            worst = np.minimum(rank[:, tab.head], rank[:, tails])
-            for i, b in enumerate(live):
-                out[b.id] = RigBody(b.id, q[i], length[i], offset[i], _BY_RANK[worst[i]])
-                keep[b.id] = (fr.t, g[i], q[i])
-        self.state = keep
-        bodies = tuple(out[b.id] for b in fr.bodies)
         extra = {k: v for k, v in fr.extra.items() if k == "src"}
-        return RigFrame(fr.seq, fr.t, bodies, extra)
+        if not live:
+            self.state, self._ids = {}, ()
+            return RigFrame(fr.seq, fr.t, tuple(RigBody(b.id) for b in fr.bodies), extra)
+        b = len(NAMES)
+        ids = tuple(x.id for x in live)
+        xyz = np.stack([x.xyz for x in live])  # type: ignore[misc]
+        states = np.stack([x.state for x in live])  # type: ignore[misc]
+        t_prev, prev, prev_rot = self._previous(ids, b)
+        has_prev = np.abs(fr.t - t_prev) < 1.0  # NaN: a new body; a stalled clock too
+        dt = np.maximum(fr.t - t_prev, 0.0)
+        frames, length, out = rigsolve.solve(tab, xyz, prev, has_prev, dt,
+                                             self.max_twist_speed, self.twist_smoothing)
+        q = rigsolve.from_matrix(out[..., :9])
+        # sign continuity: nearest the last frame's, else w >= 0
+        ref = np.where(has_prev[:, None], np.vecdot(q, prev_rot), q[..., 0])
+        q = np.where((ref < 0)[..., None], -q, q)
+        pose = np.concatenate((q, length[..., None], out[..., 9:] * _offset_mask(tab)), axis=-1)
+        rank = _RANK.take(states).take(rigsolve.plan(tab).ht, axis=1)
+        worst = _BY_RANK.take(np.minimum(rank[:, :b], rank[:, b:]))
+        self.state = {bid: i for i, bid in enumerate(ids)}
+        self._ids, self._t, self._rot = ids, np.full(len(ids), fr.t), q
+        self._frames = frames[:, :b, :2].copy()
+        rows = iter(range(len(live)))
+        bodies = tuple(RigBody(x.id) if x.xyz is None or x.state is None else
+                       _body(x.id, pose, worst, next(rows)) for x in fr.bodies)
+        return RigFrame(fr.seq, fr.t, bodies, extra, pose, worst)
+
+
+def _body(bid: str, pose: Arr, worst: npt.NDArray[np.int8], i: int) -> RigBody:
+    p = pose[i]
+    return RigBody(bid, p[:, :4], p[:, 4], p[:, 5:], worst[i])
+
+
+@cache
+def _offset_mask(tab: Table) -> Arr:
+    return tab.offset[:, None].astype(np.float64)

@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
+from functools import cache
 
 import numpy as np
+import numpy.typing as npt
 
 from edge import config
-from edge.core import frame, recording, rig
+from edge.core import fixed, frame, recording, rig
 from edge.errors import FrameError
 
 MAGIC = "RIG/1"
@@ -157,9 +159,69 @@ def parse(payload: bytes | bytearray | str, *, max_bodies: int = frame.MAX_BODIE
     return rig.RigFrame(seq, t, tuple(bodies), extra)
 
 
+_LETTERS = np.frombuffer(frame.LETTERS.encode("ascii"), dtype=np.uint8)
+
+
+@cache
+def _layout() -> tuple[fixed.Layout, npt.NDArray[np.intp]]:
+    """One body block as a fixed.Layout, and which pose entries (bone · 8 + k) it prints."""
+    tab = rig.table()
+    parts: list[bytes | fixed.Num | fixed.Char] = []
+    pick: list[int] = []
+    for i, name in enumerate(rig.NAMES):
+        parts.append(name.encode("ascii"))
+        for _ in range(4):
+            parts += [b" ", fixed.Num(6)]
+        parts += [b" ", fixed.Num(4, 3), b" ", fixed.Char()]
+        pick += [i * 8 + k for k in range(5)]
+        if tab.offset[i]:
+            for k in range(3):
+                parts += [b" ", fixed.Num(4, 3)]
+                pick.append(i * 8 + 5 + k)
+        parts.append(b"\n")
+    return fixed.layout(parts), np.array(pick, dtype=np.intp)
+
+
 def serialize(fr: rig.RigFrame) -> bytes:
     """Encode a RigFrame as RIG/1: quaternions to 6 decimals, lengths and offsets to 0.1 mm.
-    ``parse(serialize(f))`` round-trips to that precision."""
+    ``parse(serialize(f))`` round-trips to that precision. All bodies' numbers are written in
+    one go (``fixed``); Python's formatting only for what does not fit (a non-finite number)."""
+    head = [f"{MAGIC} seq={fr.seq} t={fr.t:.6f}"]
+    head.extend(f"{k}={v}" for k, v in fr.extra.items())
+    live = [b for b in fr.bodies if not b.lost]
+    text = None
+    if live:
+        pose, states = fr.pose, fr.states
+        if pose is None or states is None or len(pose) != len(live):
+            pose = np.stack([_pack(b) for b in live])
+            states = np.stack([b.state for b in live if b.state is not None])
+        lay, pick = _layout()
+        text = fixed.render(lay, pose.reshape(len(live), -1).take(pick, axis=1),
+                            _LETTERS.take(states))
+    if live and text is None:
+        return _serialize_slow(fr)
+    out = [(" ".join(head) + "\n").encode("ascii")]
+    start = 0
+    ends = iter(np.cumsum(text[1]).tolist() if text is not None else ())
+    for body in fr.bodies:
+        if body.lost:
+            out.append(f"body {body.id} lost\n".encode("ascii"))
+            continue
+        assert text is not None
+        end = next(ends)
+        out += [f"body {body.id}\n".encode("ascii"), text[0][start:end]]
+        start = end
+    return b"".join(out)
+
+
+def _pack(b: rig.RigBody) -> npt.NDArray[np.float64]:
+    """One body's ``(B, 8)``: rot, length, offset."""
+    assert b.rot is not None and b.length is not None and b.offset is not None
+    return np.concatenate((b.rot, b.length[:, None], b.offset), axis=1)
+
+
+def _serialize_slow(fr: rig.RigFrame) -> bytes:
+    """``serialize`` by Python's formatting, one number at a time."""
     head = [f"{MAGIC} seq={fr.seq} t={fr.t:.6f}"]
     head.extend(f"{k}={v}" for k, v in fr.extra.items())
     out = [" ".join(head)]

@@ -1,9 +1,9 @@
-"""``rig.solve`` for one body in plain floats: the same maths, step for step, ~4× cheaper.
+"""The rig's solve as first written: plain floats, quaternion by quaternion, one body.
 
-With one body numpy's per-call overhead is nearly all of ``rig.solve``'s cost (some 150 calls
-on arrays of a few dozen numbers), so the usual case — one person in front of a sensor — takes
-this path; tests/test_rig.py checks that both give the same rotations on real recordings.
-Quaternions are ``(w, x, y, z)`` tuples; see ``quat`` for the conventions.
+The reference the array path (``edge.core.rigsolve``) is checked against in tests/test_rig.py:
+the same maths as ``edge.core.rig``'s docstring, step for step, with nothing vectorised. (It was
+``edge/core/rigone.py``, the live path for up to four bodies, until the array path got cheaper.)
+Quaternions are ``(w, x, y, z)`` tuples; see ``edge.core.quat`` for the conventions.
 """
 
 from __future__ import annotations
