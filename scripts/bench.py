@@ -1,12 +1,14 @@
 """Per-frame cost of the core, side by side in one run (see docs/performance.md).
 
 parse / push (correct + filter) / tick (predict + hold lengths) / serialize, for 1 and 6
-bodies, and the same Kalman filter written as a plain per-joint loop beside the bank.
+bodies, and the same Kalman filter written as a plain per-joint loop beside the bank; then the
+rig (solve + RIG/1 text) against its first version (scripts/bench_rig.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,10 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from edge import config, importers
-from edge.core import frame, rig, rigframe, topology
+from edge.core import frame, topology
 from edge.core.pipeline import SensorPipeline
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+import bench_rig  # noqa: E402
 
 
 def best(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
@@ -59,8 +63,7 @@ def main() -> None:
     topo = topology.get()
     recs = list(importers.laban(ROOT / "tests/data/Ges01_wavehand.csv"))
     frames = [frame.parse(r.payload) for r in recs]
-    print(f"{'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} {'serialize':>10} {'rig':>9} "
-          f"{'rig text':>9}  (µs per frame)")
+    print(f"{'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} {'serialize':>10}  (µs per frame)")
     for nb in (1, 6):
         bodies = [tuple(frame.Body(str(i), f.bodies[0].xyz, f.bodies[0].state)
                         for i in range(nb)) for f in frames]
@@ -84,20 +87,7 @@ def main() -> None:
         t_push = best(push, args.n)
         t_tick = best(lambda: pipe.tick(state["t"] + 0.01), args.n)
         t_ser = best(lambda: frame.serialize(out), args.n)
-        rigger = rig.Rig()
-        clock = {"t": out.t}
-
-        def rig_step() -> None:  # a new frame time each call: the hold path, as live
-            clock["t"] += 1 / 60
-            rigger.update(frame.Frame(out.seq, clock["t"], out.bodies))
-
-        rig_step()
-        t_rig = best(rig_step, max(1, args.n // 10))
-        rf = rigger.update(frame.Frame(out.seq, clock["t"] + 1 / 60, out.bodies))
-        assert rf is not None
-        t_rig_ser = best(lambda: rigframe.serialize(rf), args.n)
-        print(f"{nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f} "
-              f"{t_rig:>9.1f} {t_rig_ser:>9.1f}")
+        print(f"{nb:>6} {t_parse:>9.1f} {t_push:>9.1f} {t_tick:>9.1f} {t_ser:>10.1f}")
 
     # the same filter: one bank over 25 joints against 25 per-joint filter objects
     rng = np.random.default_rng(0)
@@ -126,6 +116,7 @@ def main() -> None:
     t_loop = best(loop_step, max(args.n // 20, 20))
     print(f"\nKalman step, 25 joints: bank {t_bank:.1f} µs, per-joint loop {t_loop:.1f} µs, "
           f"bank is {t_loop / t_bank:.1f}× faster")
+    bench_rig.main(max(args.n // 5, 20))  # the rig against its first version
 
 
 if __name__ == "__main__":

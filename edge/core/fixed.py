@@ -44,9 +44,9 @@ class Layout:
     keep: npt.NDArray[np.bool_]  # (L,) cells always written
     scale: Arr  # (F,) 10^decimals
     limit: Arr  # (F,) the first rounded value that no longer fits
-    digit_col: Idx  # (D,) every digit cell: column, number, place value
-    digit_num: Idx
-    digit_pow: npt.NDArray[np.int64]
+    digit_col: Idx  # (D,) every digit cell: its column, and its number · P + place
+    digit_at: Idx
+    places: Arr  # (P,) 10^place, P the most places of any number
     lead_col: Idx  # (Z,) integer digits above the units: kept iff the number reaches them
     lead_num: Idx
     lead_pow: npt.NDArray[np.int64]
@@ -83,7 +83,7 @@ def layout(parts: Sequence[bytes | Num | Char]) -> Layout:
                     zpow.append(10 ** (dec + place))
                 dcol.append(len(tpl))
                 dnum.append(f)
-                dpow.append(10 ** (dec + place))
+                dpow.append(dec + place)
                 tpl.append(ord("0"))
                 keep.append(place == 0)
             if dec:
@@ -92,15 +92,18 @@ def layout(parts: Sequence[bytes | Num | Char]) -> Layout:
             for place in range(dec - 1, -1, -1):
                 dcol.append(len(tpl))
                 dnum.append(f)
-                dpow.append(10 ** place)
+                dpow.append(place)
                 tpl.append(ord("0"))
                 keep.append(True)
 
     def ix(x: list[int]) -> Idx:
         return np.array(x, dtype=np.intp)
 
+    n_places = max(dpow) + 1 if dpow else 1
     return Layout(np.array(tpl, dtype=np.uint8), np.array(keep, dtype=bool), np.array(scale),
-                  np.array(limit), ix(dcol), ix(dnum), np.array(dpow, dtype=np.int64),
+                  np.array(limit), ix(dcol),
+                  ix([f * n_places + q for f, q in zip(dnum, dpow, strict=True)]),
+                  10.0 ** np.arange(n_places),
                   ix(zcol), ix(znum), np.array(zpow, dtype=np.int64), ix(scol), ix(ccol))
 
 
@@ -113,9 +116,12 @@ def render(lay: Layout, values: Arr, chars: npt.NDArray[np.uint8] | None = None
         return None
     n = rounded.astype(np.int64)
     rows = values.shape[0]
+    # floor(n / 10^p) is exact in floating point for n < 2^53: the digit at p is its last
+    above = np.floor(rounded[..., None] / lay.places)  # (R, F, P)
+    digits = above - 10.0 * np.floor(above / 10.0)
     buf = np.empty((rows, len(lay.template)), dtype=np.uint8)
     buf[:] = lay.template
-    buf[:, lay.digit_col] = n.take(lay.digit_num, axis=1) // lay.digit_pow % 10 + 48
+    buf[:, lay.digit_col] = digits.reshape(rows, -1).take(lay.digit_at, axis=1) + 48.0
     if chars is not None:
         buf[:, lay.char_col] = chars
     keep = np.empty(buf.shape, dtype=bool)

@@ -197,6 +197,7 @@ for _i, _j, _terms in (
     if _i == _j:
         _K0[_i * 5] = 1.0
 _DIAG = np.array([0, 5, 10, 15])
+_EYE = np.eye(3)
 
 
 def from_matrix(m9: Arr) -> Arr:
@@ -252,15 +253,16 @@ def solve(tab: Table, xyz: Arr, prev: Arr, has_prev: npt.NDArray[np.bool_], dt: 
     dh = np.where(short[..., None], prev[:, :, 0], d)
     eh = swing(prev[:, :, 0], prev[:, :, 1], dh)
     hold = np.empty((n, b + 1, 4, 3))
-    hold[:, b, :3] = np.eye(3)
+    hold[:, b, :3] = _EYE
     hold[:, :b, 0], hold[:, :b, 1], hold[:, :b, 2] = dh, eh, cross(dh, eh)
-    gain = np.ones((n, 1, 1))
-    if twist_smoothing > 0:
-        gain = np.where(has_prev, 1.0 - np.exp(-np.clip(dt, 0.0, 1.0) / twist_smoothing),
-                        1.0)[:, None, None]
-    lim = np.where(has_prev, max_twist_speed * np.clip(dt, 0.0, 0.25), np.inf)[:, None]
     all_prev = bool(has_prev.all())
-    some_prev = bool(has_prev.any())
+    some_prev = all_prev or bool(has_prev.any())
+    dt = np.minimum(np.maximum(dt, 0.0), 1.0)
+    gain = 1.0 - np.exp(dt * (-1.0 / twist_smoothing)) if twist_smoothing > 0 else np.ones(n)
+    lim = max_twist_speed * np.minimum(dt, 0.25)
+    if not all_prev:
+        gain, lim = np.where(has_prev, gain, 1.0), np.where(has_prev, lim, np.inf)
+    gain, lim = gain[:, None, None], lim[:, None]
     hp = has_prev[:, None, None]
     short_c = short[:, cued, None]
     dh_c, eh_c = dh[:, cued], eh[:, cued]
