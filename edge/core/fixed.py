@@ -103,7 +103,7 @@ def layout(parts: Sequence[bytes | Num | Char]) -> Layout:
     return Layout(np.array(tpl, dtype=np.uint8), np.array(keep, dtype=bool), np.array(scale),
                   np.array(limit), ix(dcol),
                   ix([f * n_places + q for f, q in zip(dnum, dpow, strict=True)]),
-                  10.0 ** np.arange(n_places),
+                  np.power(10.0, np.arange(n_places, dtype=np.float64)),
                   ix(zcol), ix(znum), np.array(zpow, dtype=np.int64), ix(scol), ix(ccol))
 
 
