@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from itertools import pairwise
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -40,12 +41,15 @@ FLAT = 1e-9  # 1 + u·d below this: u and d opposite, the swing is a half turn
 
 @dataclass(frozen=True, eq=False)
 class Plan:
-    """Index tables over a bone table. Frames are ``(N, B + 1, 4, 3)``: per bone the rows
-    ``d, e, t`` and the head's offset from the parent's head; row ``B`` is the camera frame."""
+    """Index tables over a bone table. Frames are ``(N, B + 1, 4, 3)``, bones in the internal
+    order (``order``): per bone the rows ``d, e, t`` and the head's offset from the parent's
+    head; row ``B`` is the camera frame."""
 
     b: int
-    cued: Idx  # (K,) bones with cues
-    levels: tuple[Idx, ...]  # bones without cues, parents in earlier levels
+    k: int  # bones with cues: internal positions 0 … K − 1 (bones are kept in the order
+    levels: tuple[slice, ...]  # cued, then the levels of bones without cues, parents first)
+    order: Idx  # (B,) internal position → bone
+    inv: Idx  # (B,) bone → internal position
     to: Idx  # (M,) joints: vectors to − frm: bones B | cue axes K·C | cues K·C | offsets B
     frm: Idx
     root_head: int
@@ -57,12 +61,12 @@ class Plan:
     sigma: Arr  # (K, C, 1): cue rest = σ c
     any_axis: bool
     lo: Arr  # (K, C)
-    inv: Arr  # (K, C): 1 / (hi − lo)
+    span: Arr  # (K, C): 1 / (hi − lo)
     share: Arr  # (K, C)
     limit: Arr  # (K, C)
     out_pick: Idx  # (B·12,) entries of (G_p-frame · bone-frame) giving L (9) and offset (3)
     out_sign: Arr  # (B·12,)
-    parent: Idx  # (B,) parent, B for the root
+    parent: Idx  # (B,) internal: the parent's position, B for the root
     ht: Idx  # (2B,) head joints, then tail joints (head for none)
 
 
@@ -103,20 +107,28 @@ def plan(tab: Table) -> Plan:
                 if abs(abs(sig) - 1.0) > 1e-12:
                     raise AssertionError("a bone's cue rest directions must be ± one axis")
                 sigma[n, s, 0] = sig
-    frames = [_rest_frame(rest_a[i], rest_c[i]) for i in range(b)] + [np.eye(3)]
-    parent = np.where(tab.parent >= 0, tab.parent, b).astype(np.intp)
+    if cued[0] != 0 or (tab.parent[1:] < 0).any():
+        raise AssertionError("the first bone must be the only root, and have cues")
+    order = np.concatenate((cued, *tab.swing_levels)).astype(np.intp)
+    inv = np.argsort(order).astype(np.intp)
+    bounds = np.cumsum([0, k] + [len(lvl) for lvl in tab.swing_levels])[1:]
+    levels = tuple(slice(int(x), int(y)) for x, y in pairwise(bounds.tolist()))
+    frames = [_rest_frame(rest_a[i], rest_c[i]) for i in order] + [np.eye(3)]
+    parent = np.array([inv[tab.parent[i]] if tab.parent[i] >= 0 else b for i in order],
+                      dtype=np.intp)
 
-    def picks(bones: Idx) -> tuple[Idx, Arr]:
+    def picks(pos: range) -> tuple[Idx, Arr]:
         rows, signs = [], []
         for vec in (rest_a, rest_c):
-            for i in bones:
-                j, s = _pick(frames[parent[i]], vec[i])
-                rows.append(parent[i] * 4 + j)
+            for j in pos:
+                row, s = _pick(frames[parent[j]], vec[order[j]])
+                rows.append(parent[j] * 4 + row)
                 signs.append(s)
         return np.array(rows, dtype=np.intp), np.array(signs)[:, None]
 
     out_pick, out_sign = [], []
-    for i in range(b):
+    for bone in range(b):
+        i = int(inv[bone])
         rp, rb = frames[parent[i]], frames[i]
         # L = Rest_p M Rest_bᵀ, M_ij = f_p,i · x_b,j: each entry one ±M entry; offset_x likewise
         for x in range(3):
@@ -132,38 +144,34 @@ def plan(tab: Table) -> Plan:
     tail = np.where(tab.tail >= 0, tab.tail, tab.head)
     axis = np.where(tab.cue_axis[cued] >= 0, tab.cue_axis[cued], tab.cue_from[cued]).ravel()
     head_p = tab.head[np.maximum(tab.parent, 0)]
-    to = np.concatenate((tail, axis, tab.cue_to[cued].ravel(), tab.head))
-    frm = np.concatenate((tab.head, tab.cue_from[cued].ravel(), tab.cue_from[cued].ravel(),
-                          head_p))
+    to = np.concatenate((tail[order], axis, tab.cue_to[cued].ravel(), tab.head[order]))
+    frm = np.concatenate((tab.head[order], tab.cue_from[cued].ravel(),
+                          tab.cue_from[cued].ravel(), head_p[order]))
     lo, hi = tab.cue_lo[cued], tab.cue_hi[cued]
+    cue_pick, cue_sign = picks(range(k))
     return Plan(
-        b=b, cued=cued, levels=tab.swing_levels, to=to.astype(np.intp),
+        b=b, k=k, levels=levels, order=order, inv=inv, to=to.astype(np.intp),
         frm=frm.astype(np.intp), root_head=int(tab.head[0]),
-        short_fixed=tab.tail < 0, rest=np.stack((rest_a, rest_c), axis=1),
-        cue_pick=picks(cued)[0], cue_sign=picks(cued)[1],
-        level_pick=tuple(picks(lvl) for lvl in tab.swing_levels),
+        short_fixed=(tab.tail < 0)[order],
+        rest=np.stack((rest_a, rest_c), axis=1)[order],
+        cue_pick=cue_pick, cue_sign=cue_sign,
+        level_pick=tuple(picks(range(lvl.start, lvl.stop)) for lvl in levels),
         sigma=sigma, any_axis=bool((tab.cue_axis[cued] >= 0).any()), lo=lo,
-        inv=1.0 / (hi - lo), share=tab.cue_share[cued],
+        span=1.0 / (hi - lo), share=tab.cue_share[cued],
         limit=np.broadcast_to(tab.limit[cued][:, None], lo.shape).copy(),
         out_pick=np.array(out_pick, dtype=np.intp), out_sign=np.array(out_sign),
         parent=parent, ht=np.concatenate((tab.head, tail)).astype(np.intp),
     )
 
 
-def _cross(a: Arr, b: Arr) -> Arr:
-    out: Arr = np.cross(a, b)
-    return out
-
-
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-_EPS9 = np.ascontiguousarray(_EPS.transpose(1, 2, 0).reshape(9, 3))  # (a_j b_k) @ → (a × b)_i
+_P1 = np.array([1, 2, 0])
+_P2 = np.array([2, 0, 1])
 
 
 def cross(a: Arr, b: Arr) -> Arr:
-    """``a × b`` as one outer product and one matrix product (np.cross costs ~10× more)."""
-    out: Arr = (a[..., :, None] * b[..., None, :]).reshape(*a.shape[:-1], 9) @ _EPS9
+    """``a × b`` from four gathers (np.cross costs several times more on small arrays)."""
+    out: Arr = a.take(_P1, axis=-1) * b.take(_P2, axis=-1) - a.take(_P2, axis=-1) * b.take(
+        _P1, axis=-1)
     return out
 
 
@@ -225,7 +233,7 @@ def solve(tab: Table, xyz: Arr, prev: Arr, has_prev: npt.NDArray[np.bool_], dt: 
     ``has_prev``); ``dt (N,)`` s since it.
     """
     p = plan(tab)
-    n, b, cued = xyz.shape[0], p.b, p.cued
+    n, b = xyz.shape[0], p.b
     k, c = p.lo.shape
     kc = k * c
     v = xyz.take(p.to, axis=1) - xyz.take(p.frm, axis=1)  # (N, M, 3)
@@ -239,13 +247,13 @@ def solve(tab: Table, xyz: Arr, prev: Arr, has_prev: npt.NDArray[np.bool_], dt: 
     if p.any_axis:
         h = unit[:, b:].reshape(n, k, c, 3)
         cv = cv - np.vecdot(cv, h)[..., None] * h
-    dc = d[:, cued]
+    dc = d[:, :k]
     dc4 = dc[:, :, None]
     s = cv - np.vecdot(cv, dc4)[..., None] * dc4
     sn = np.sqrt(np.vecdot(s, s))
     vn = np.sqrt(np.vecdot(cv, cv))
-    x = np.minimum(np.maximum((sn / np.maximum(vn, 1e-9) - p.lo) * p.inv, 0.0), 1.0)
-    ok = (sn > 1e-4) & ~short[:, cued, None]
+    x = np.minimum(np.maximum((sn / np.maximum(vn, 1e-9) - p.lo) * p.span, 0.0), 1.0)
+    ok = (sn > 1e-4) & ~short[:, :k, None]
     conf = np.where(ok, x * x * (3.0 - 2.0 * x) * p.share, 0.0)
     s = s * (p.sigma / np.maximum(sn, 1e-12)[..., None])  # unit, and images of c, not ± c
     # the hold: last frame's frame swung onto today's direction (a new body: the rest's)
@@ -264,8 +272,8 @@ def solve(tab: Table, xyz: Arr, prev: Arr, has_prev: npt.NDArray[np.bool_], dt: 
         gain, lim = np.where(has_prev, gain, 1.0), np.where(has_prev, lim, np.inf)
     gain, lim = gain[:, None, None], lim[:, None]
     hp = has_prev[:, None, None]
-    short_c = short[:, cued, None]
-    dh_c, eh_c = dh[:, cued], eh[:, cued]
+    short_c = short[:, :k, None]
+    dh_c, eh_c = dh[:, :k], eh[:, :k]
     frames = hold.copy()
 
     def solve_cued(parents: Arr) -> None:
@@ -301,21 +309,19 @@ def solve(tab: Table, xyz: Arr, prev: Arr, has_prev: npt.NDArray[np.bool_], dt: 
         phi = np.where(cq * cq + sq * sq > 0.09, 2.0 * np.arctan2(sq, cq), 0.0)
         phi = np.minimum(np.maximum(phi, -lim), lim)[..., None]  # the twist speed limit
         co, si = np.cos(phi), np.sin(phi)
-        cf3 = frames[:, cued]
-        cf3[:, :, 0], cf3[:, :, 1], cf3[:, :, 2] = bd, co * be + si * bt, co * bt - si * be
-        frames[:, cued] = cf3
+        fc = frames[:, :k]  # a view
+        fc[:, :, 0], fc[:, :, 1], fc[:, :, 2] = bd, co * be + si * bt, co * bt - si * be
 
     def solve_swing() -> None:
         """The bones without cues: the parent's frame swung onto the bone, level by level."""
         for lvl, (pick, sign) in zip(p.levels, p.level_pick, strict=True):
             ur = frames.reshape(n, -1, 3).take(pick, axis=1) * sign
-            m = len(lvl)
+            m = lvl.stop - lvl.start
             u, r = ur[:, :m], ur[:, m:]
             dd = np.where(short[:, lvl, None], u, d[:, lvl])
             e = swing(u, r, dd)
-            lf = frames[:, lvl]
-            lf[:, :, 0], lf[:, :, 1], lf[:, :, 2] = dd, e, cross(dd, e)
-            frames[:, lvl] = lf
+            fl = frames[:, lvl]  # a view
+            fl[:, :, 0], fl[:, :, 1], fl[:, :, 2] = dd, e, cross(dd, e)
 
     solve_cued(hold)
     solve_swing()
@@ -330,4 +336,4 @@ def solve(tab: Table, xyz: Arr, prev: Arr, has_prev: npt.NDArray[np.bool_], dt: 
     fp = frames.take(p.parent, axis=1)[:, :, :3]
     m = np.matmul(fp, frames[:, :b].swapaxes(-1, -2))  # (N, B, 3, 4): f_p,i · x_b,j
     out = (m.reshape(n, -1).take(p.out_pick, axis=1) * p.out_sign).reshape(n, b, 12)
-    return frames, length, out
+    return frames, length.take(p.inv, axis=1), out
