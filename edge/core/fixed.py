@@ -49,7 +49,7 @@ class Layout:
     places: Arr  # (P,) 10^place, P the most places of any number
     lead_col: Idx  # (Z,) integer digits above the units: kept iff the number reaches them
     lead_num: Idx
-    lead_pow: npt.NDArray[np.int64]
+    lead_pow: Arr
     sign_col: Idx  # (F,)
     char_col: Idx  # (H,)
 
@@ -104,7 +104,7 @@ def layout(parts: Sequence[bytes | Num | Char]) -> Layout:
                   np.array(limit), ix(dcol),
                   ix([f * n_places + q for f, q in zip(dnum, dpow, strict=True)]),
                   np.power(10.0, np.arange(n_places, dtype=np.float64)),
-                  ix(zcol), ix(znum), np.array(zpow, dtype=np.int64), ix(scol), ix(ccol))
+                  ix(zcol), ix(znum), np.array(zpow, dtype=np.float64), ix(scol), ix(ccol))
 
 
 def render(lay: Layout, values: Arr, chars: npt.NDArray[np.uint8] | None = None
@@ -114,11 +114,9 @@ def render(lay: Layout, values: Arr, chars: npt.NDArray[np.uint8] | None = None
     rounded = np.rint(np.abs(values) * lay.scale)
     if not (rounded < lay.limit).all():  # NaN compares False
         return None
-    n = rounded.astype(np.int64)
     rows = values.shape[0]
-    # floor(n / 10^p) is exact in floating point for n < 2^53: the digit at p is its last
-    above = np.floor(rounded[..., None] / lay.places)  # (R, F, P)
-    digits = above - 10.0 * np.floor(above / 10.0)
+    # floor(n / 10^p) is exact in floating point for integers n < 2^53: its last digit is p's
+    digits = np.fmod(np.floor(rounded[..., None] / lay.places), 10.0)  # (R, F, P)
     buf = np.empty((rows, len(lay.template)), dtype=np.uint8)
     buf[:] = lay.template
     buf[:, lay.digit_col] = digits.reshape(rows, -1).take(lay.digit_at, axis=1) + 48.0
@@ -126,6 +124,6 @@ def render(lay: Layout, values: Arr, chars: npt.NDArray[np.uint8] | None = None
         buf[:, lay.char_col] = chars
     keep = np.empty(buf.shape, dtype=bool)
     keep[:] = lay.keep
-    keep[:, lay.lead_col] = n.take(lay.lead_num, axis=1) >= lay.lead_pow
-    keep[:, lay.sign_col] = (values < 0) & (n > 0)
+    keep[:, lay.lead_col] = rounded.take(lay.lead_num, axis=1) >= lay.lead_pow
+    keep[:, lay.sign_col] = (values < 0) & (rounded > 0)
     return buf[keep].tobytes(), keep.sum(axis=1)
