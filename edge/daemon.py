@@ -29,7 +29,7 @@ import numpy as np
 import paho.mqtt.client as paho
 
 from edge import FORMAT, __version__, accounts, config, fusion, mqtt, service
-from edge.core import frame, sanity, topology
+from edge.core import frame, rig, rigframe, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
 
@@ -68,6 +68,7 @@ class Sensor:
     unsent: float | None = None  # arrival of the newest frame not yet in an output frame
     rates: tuple[float, float] = (0.0, 0.0)
     counted: tuple[int, int] = (0, 0)
+    rigger: rig.Rig | None = None  # bone rotations of this stream (cfg.rig, docs/rig.md)
 
 
 @dataclass
@@ -288,6 +289,7 @@ class Daemon:
             "topics": {
                 "raw": f"{dc.raw_prefix}/+",
                 "corrected": f"{dc.corrected_prefix}/+",
+                "rig": f"{cfg.rig.prefix}/+" if cfg.rig.enabled else "",
                 "status": STATUS_TOPIC,
                 "control": CONTROL_TOPIC,
                 "info": INFO_TOPIC,
@@ -374,6 +376,7 @@ class Daemon:
                 continue
             if self.connected:
                 self.client.publish(f"{prefix}/{name}", frame.serialize(out), qos=0)
+            self._publish_rig(name, s, out, now)
             s.frames_out += 1
             if s.unsent is not None:
                 self.latency.append(now - s.unsent)
@@ -407,6 +410,22 @@ class Daemon:
             self.cfg = accounts.with_login(self.cfg, login)
             self.client.username_pw_set(*login)
             log.info("logged in as edge's own daemon account")
+
+    def _publish_rig(self, name: str, s: Sensor, out: frame.Frame, now: float) -> None:
+        """The bone rotations of a corrected frame on ``<rig.prefix>/<sensor>`` (RIG/1)."""
+        rc = self.cfg.rig
+        if not rc.enabled:
+            return
+        if s.rigger is None:
+            s.rigger = rig.Rig(rc.max_twist_speed, rc.twist_smoothing)
+        try:
+            rf = s.rigger.update(out)
+        except Exception as exc:  # a rig bug must not take the corrected stream down
+            log.exception("rig error on a frame of %s", name, extra={"sensor": name})
+            self.drops.add("rig_error", name, repr(exc), now)
+            return
+        if rf is not None and self.connected:
+            self.client.publish(f"{rc.prefix}/{name}", rigframe.serialize(rf), qos=0)
 
     def _connect(self) -> None:
         self._own_login()

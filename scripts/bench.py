@@ -8,6 +8,7 @@
    plain numpy implementation of the paper's method (``scripts/paper_numpy.py``): CPU seconds
    (user + sys) minus the same program's start-up on a one-frame recording, per raw body-frame.
 3. The Kalman bank against the same filter written as a per-joint loop.
+4. The rig (solve + RIG/1 text) against its first version (scripts/bench_rig.py).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ from edge.sensors import standin
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = "2464c1e"  # the code issue 14 started from
+sys.path.insert(0, str(ROOT / "scripts"))
+import bench_rig  # noqa: E402
 
 
 def best(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
@@ -248,6 +251,7 @@ def main() -> None:
     t_loop = best(loop_step, max(args.n // 20, 20))
     print(f"\nKalman step, 25 joints: bank {t_bank:.1f} µs, per-joint loop {t_loop:.1f} µs, "
           f"bank is {t_loop / t_bank:.1f}× faster")
+    bench_rig.main(max(args.n // 5, 20))  # the rig against its first version
 
 
 if __name__ == "__main__":
