@@ -95,6 +95,10 @@ class LocalClient:
     def __init__(self, embedded: Any) -> None:
         self.embedded = embedded
 
+    def wants(self, topic: str) -> bool:
+        """Whether any subscriber would get a message on ``topic`` (the broker's own table)."""
+        return bool(self.embedded.wanted(topic))
+
     def publish(self, topic: str, payload: bytes | str, qos: int = 0, retain: bool = False
                 ) -> _Published:
         data = payload.encode() if isinstance(payload, str) else bytes(payload)

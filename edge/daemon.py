@@ -416,6 +416,11 @@ class Daemon:
         rc = self.cfg.rig
         if not rc.enabled:
             return
+        topic = f"{rc.prefix}/{name}"
+        wants = getattr(self.client, "wants", None)  # in the broker's process: its subscriptions
+        if wants is not None and not wants(topic):
+            s.rigger = None  # nobody reads it: no solve; a new reader's first frame starts afresh
+            return
         if s.rigger is None:
             s.rigger = rig.Rig(rc.max_twist_speed, rc.twist_smoothing)
         try:
@@ -425,7 +430,7 @@ class Daemon:
             self.drops.add("rig_error", name, repr(exc), now)
             return
         if rf is not None and self.connected:
-            self.client.publish(f"{rc.prefix}/{name}", rigframe.serialize(rf), qos=0)
+            self.client.publish(topic, rigframe.serialize(rf), qos=0)
 
     def _connect(self) -> None:
         self._own_login()

@@ -13,11 +13,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import BACKENDS, PahoClient, free_port
 
 from edge import config, mqtt
-from edge.core import frame
+from edge.core import frame, rig, rigframe
 from edge.sensors import standin
 from edge.supervise import wait_port
 
@@ -85,6 +86,58 @@ def _corrected_flow(port: int, log: Path) -> None:
         sensor_client.disconnect()
 
 
+def _rig_flow(port: int, log: Path) -> None:
+    """A reader that subscribes to the rig streams later gets them (in the broker's process the
+    daemon solves the rig only while someone subscribes), and forward kinematics from them
+    rebuilds the corrected joints of the same ``seq`` within 5 mm."""
+    reader = PahoClient("127.0.0.1", port)
+    sensor_client = mqtt.client(config.Mqtt(host="127.0.0.1", port=port, username="k1",
+                                            password=PASSWORD), "test-rig-sensor")
+    sensor_client.connect("127.0.0.1", port)
+    sensor_client.loop_start()
+    tab = rig.table()
+    try:
+        reader.subscribe("skeleton/corrected/k1")
+        reader.subscribe("skeleton/rig/#")
+        stand_in = standin.StandIn(2)
+        corrected: dict[int, frame.Frame] = {}
+        rigs: list[rig.RigFrame] = []
+        deadline = time.monotonic() + 20
+        k = 0
+        while len(rigs) < 30 and time.monotonic() < deadline:
+            sensor_client.publish("skeleton/raw/k1", frame.serialize(stand_in.frame_at(k / 30)))
+            k += 1
+            end = time.monotonic() + 1 / 30
+            while (left := end - time.monotonic()) > 0:
+                try:
+                    msg = reader.expect(left)
+                except queue.Empty:
+                    break
+                if msg.topic == "skeleton/rig/k1":
+                    rigs.append(rigframe.parse(msg.payload))
+                else:
+                    fr = frame.parse(msg.payload)
+                    corrected[fr.seq] = fr
+        assert len(rigs) >= 30, log.read_text()[-3000:]
+        checked = 0
+        for rf in rigs:
+            fr = corrected.get(rf.seq)
+            if fr is None:
+                continue
+            for body, rb in zip(fr.bodies, rf.bodies, strict=True):
+                if body.xyz is None or rb.rot is None or rb.length is None or rb.offset is None:
+                    continue
+                xyz = rig.fk(tab, rb.rot[None], rb.length[None], rb.offset[None])[0]
+                err = np.linalg.norm(xyz[tab.joints] - body.xyz[tab.joints], axis=1).max()
+                assert err < 0.005, (rf.seq, err)
+                checked += 1
+        assert checked >= 20, checked
+    finally:
+        reader.close()
+        sensor_client.loop_stop()
+        sensor_client.disconnect()
+
+
 def _stops(proc: subprocess.Popen[bytes], log: Path) -> None:
     proc.send_signal(signal.SIGTERM)
     try:
@@ -126,6 +179,7 @@ def test_run_is_one_process_with_accounts(backend: str, tmp_path: Path) -> None:
     proc, port, _, log = _start(tmp_path, backend)
     try:
         _corrected_flow(port, log)
+        _rig_flow(port, log)
         _tune(port, tmp_path, log)
         kids = _children(proc.pid)
         # the broker and the daemon are this process; Mosquitto is its only child

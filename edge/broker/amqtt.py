@@ -340,6 +340,12 @@ class _GuardedBroker(_AmqttBroker):  # type: ignore[misc]
             self.tap(topic, data)
         await super()._broadcast_message(session, topic, data, force_qos)
 
+    def wanted(self, topic: str) -> bool:
+        """Whether any client subscribes to ``topic`` now (its filters, wildcards included):
+        the in-process daemon skips work whose message nobody would get."""
+        return any(holders and users.matches(filt, topic)
+                   for filt, holders in self._subscriptions.items())
+
     def deliver(self, topic: str, data: bytes, qos: int | None = None) -> None:
         """Queue ``data`` for every subscriber of ``topic`` now, from this loop's thread: a
         publish from inside the broker's process, with no MQTT connection (the tap does not
