@@ -21,8 +21,9 @@ from conftest import BACKENDS, BrokerProcess, PahoClient
 from test_daemon import Publisher, start_daemon
 from test_discovery import Netns, netns
 
-from edge import ask, config, sensor
+from edge import ask, config
 from edge.core import frame, rig, rigframe
+from edge.sensors import standin
 
 pythonosc = pytest.importorskip("pythonosc")
 from pythonosc import dispatcher, osc_server  # noqa: E402
@@ -221,7 +222,7 @@ def test_bridge_survives_the_body_leaving_and_a_broker_restart(
         amqtt_broker.start()
         client = mqtt_client(amqtt_broker)
         stop = threading.Event()
-        t = threading.Thread(target=sensor.run, args=(client.client, RAW),
+        t = threading.Thread(target=standin.run, args=(client.client, RAW),
                              kwargs={"bodies": 1, "duration": 20.0, "stop": stop}, daemon=True)
         t.start()
         try:
@@ -313,7 +314,7 @@ def test_bridge_without_an_account_on_a_broker_with_accounts(
     pub.connect(b.host, b.port)
     pub.loop_start()
     stop = threading.Event()
-    t = threading.Thread(target=sensor.run, args=(pub, RAW),
+    t = threading.Thread(target=standin.run, args=(pub, RAW),
                          kwargs={"bodies": 1, "duration": 25.0, "stop": stop}, daemon=True)
     t.start()
     proc = _bridge(b, osc.port, tmp_path, 20.0)
