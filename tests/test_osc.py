@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, BrokerProcess, PahoClient
+from conftest import BACKENDS, PASSWORD, BrokerProcess, PahoClient
 from test_daemon import Publisher, start_daemon
 from test_discovery import Netns, netns
 
@@ -42,13 +42,13 @@ ADDRESSES = {f"/tracking/trackers/{n}/{k}" for n in [*"12345678", "head"]
 @pytest.fixture(params=BACKENDS)
 def broker(request: pytest.FixtureRequest, broker_factory: Callable[..., BrokerProcess],
            tmp_path: Path) -> BrokerProcess:
-    """An open broker (no accounts, whatever this machine's /etc/edge holds), per backend."""
-    return broker_factory(request.param, users_file=str(tmp_path / "no-users"))
+    """The fixture's broker with its accounts (sensor k1, admin), per backend."""
+    return broker_factory(request.param)
 
 
 @pytest.fixture
-def amqtt_broker(broker_factory: Callable[..., BrokerProcess], tmp_path: Path) -> BrokerProcess:
-    return broker_factory("amqtt", users_file=str(tmp_path / "no-users"))
+def amqtt_broker(broker_factory: Callable[..., BrokerProcess]) -> BrokerProcess:
+    return broker_factory("amqtt")
 
 
 def test_rig_stream_rebuilds_the_corrected_stream(broker: BrokerProcess, tmp_path: Path,
@@ -60,7 +60,7 @@ def test_rig_stream_rebuilds_the_corrected_stream(broker: BrokerProcess, tmp_pat
     sub = mqtt_client(broker)
     sub.subscribe(OUT)
     sub.subscribe(RIG)
-    pub = Publisher(mqtt_client(broker), bodies=2, duration=12.0)
+    pub = Publisher(mqtt_client(broker, user="k1"), bodies=2, duration=12.0)
     try:
         _compare(sub)
     finally:
@@ -133,15 +133,18 @@ def osc() -> Iterator[OscServer]:
     s.close()
 
 
-def _bridge(broker: BrokerProcess, port: int, tmp: Path, duration: float
+def _bridge(broker: BrokerProcess, port: int, tmp: Path, duration: float,
+            login: tuple[str, ...] = ("--user", "admin", "--password", PASSWORD)
             ) -> subprocess.Popen[bytes]:
+    """``edge osc`` as a subprocess; by default as the fixture's admin, who may publish the
+    bridge's own entry on ``edge/bridges/<id>``."""
     cfg = tmp / "osc.toml"
     cfg.write_text("")
     log = open(tmp / "osc.log", "ab")  # noqa: SIM115 - the process owns it
     return subprocess.Popen(
         [sys.executable, "-m", "edge", "--config", str(cfg), "osc", "--host", broker.host,
          "--port", str(broker.port), "--target", f"127.0.0.1:{port}", "--stream", "k1",
-         "--duration", str(duration)],
+         "--duration", str(duration), *login],
         stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
 
 
@@ -170,9 +173,10 @@ def test_bridge_sends_vrchat_trackers(amqtt_broker: BrokerProcess, osc: OscServe
                                       tmp_path: Path, mqtt_client: Callable[..., PahoClient]
                                       ) -> None:
     d = start_daemon(amqtt_broker, tmp_path)
-    pub = Publisher(mqtt_client(amqtt_broker), bodies=1, duration=25.0)
+    pub = Publisher(mqtt_client(amqtt_broker, user="k1"), bodies=1, duration=25.0)
     proc = _bridge(amqtt_broker, osc.port, tmp_path, 14.0)
-    mq = config.Mqtt(host=amqtt_broker.host, port=amqtt_broker.port)
+    mq = config.Mqtt(host=amqtt_broker.host, port=amqtt_broker.port, username="admin",
+                     password=PASSWORD)  # edge/bridges/# is the daemon's and admins' to read
     try:
         first = _wait_for_trackers(osc, 0.0, 15.0)
         t0 = first + 1.0
@@ -207,7 +211,7 @@ def test_bridge_survives_the_body_leaving_and_a_broker_restart(
         amqtt_broker: BrokerProcess, osc: OscServer, tmp_path: Path,
         mqtt_client: Callable[..., PahoClient]) -> None:
     d = start_daemon(amqtt_broker, tmp_path)
-    pub = Publisher(mqtt_client(amqtt_broker), bodies=1, duration=25.0)
+    pub = Publisher(mqtt_client(amqtt_broker, user="k1"), bodies=1, duration=25.0)
     proc = _bridge(amqtt_broker, osc.port, tmp_path, 60.0)
     try:
         _wait_for_trackers(osc, 0.0, 15.0)
@@ -220,7 +224,7 @@ def test_bridge_survives_the_body_leaving_and_a_broker_restart(
         amqtt_broker.stop()
         time.sleep(1.0)
         amqtt_broker.start()
-        client = mqtt_client(amqtt_broker)
+        client = mqtt_client(amqtt_broker, user="k1")
         stop = threading.Event()
         t = threading.Thread(target=standin.run, args=(client.client, RAW),
                              kwargs={"bodies": 1, "duration": 20.0, "stop": stop}, daemon=True)
@@ -317,7 +321,7 @@ def test_bridge_without_an_account_on_a_broker_with_accounts(
     t = threading.Thread(target=standin.run, args=(pub, RAW),
                          kwargs={"bodies": 1, "duration": 25.0, "stop": stop}, daemon=True)
     t.start()
-    proc = _bridge(b, osc.port, tmp_path, 20.0)
+    proc = _bridge(b, osc.port, tmp_path, 20.0, login=())
     try:
         _wait_for_trackers(osc, 0.0, 20.0)
         assert proc.poll() is None
