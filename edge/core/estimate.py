@@ -16,13 +16,13 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import correct
+from edge.core import correct, smooth
 from edge.core.frame import E, F, N, T
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
-Rows = npt.NDArray[np.intp]
+Rows = smooth.Rows
 
 TRUST = 3.0  # a twin lends its length once it has this many samples
 MIN_BONE = 0.01  # m: a shorter measured bone is two joints bunched up, not a sample
@@ -90,7 +90,7 @@ class Proportions:
         seen = st > N
         use = seen[:, child] & np.take(seen, tb.parent, axis=1)
         use &= (length > MIN_BONE) & (length < self.max_bone)
-        L0, n0 = self.length[rows], self.seen[rows]
+        L0, n0 = self.length[rows], self.seen[rows].copy()  # n0: before this frame
         first = self.first[rows]
         L, n = correct.learn_lengths(L0, n0, first, length, use, self.alpha, OUTLIER)
         self.length[rows], self.seen[rows], self.first[rows] = L, n, first
@@ -102,7 +102,7 @@ class Proportions:
         u_now /= np.maximum(length, 1e-9)[..., None]
         body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
         k, b = np.nonzero(both)
-        self.snap[rows[k], b] = u_now[k]  # every bone's direction as this one is seen
+        self.snap[smooth.index(rows)[k], b] = u_now[k]  # every bone's direction as this one is seen
         known = self.known[rows] | both
         self.body_dir[rows], self.known[rows] = body_dir, known
         # 3. states: fitted (F) where a tracked bone's measured length is off by more than the

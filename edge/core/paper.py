@@ -11,12 +11,12 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import correct
+from edge.core import correct, smooth
 from edge.core.frame import E, F, T
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
-Rows = npt.NDArray[np.intp]
+Rows = smooth.Rows
 
 
 class PaperFit:
@@ -51,8 +51,9 @@ class PaperFit:
         accept, _ = correct.average_fit(length, mean, n, W, tol)
         accept &= both
         k, b = np.nonzero(accept)
-        self.ring[rows[k], b, count[k, b] % W] = length[k, b]  # drop the oldest, append
-        self.count[rows[k], b] += 1
+        ri = smooth.index(rows)
+        self.ring[ri[k], b, count[k, b] % W] = length[k, b]  # drop the oldest, append
+        self.count[ri[k], b] += 1
         d = correct.unit(correct.bone_vectors(xyz, topo))
         self.last_dir[rows] = np.where(both[..., None], d, self.last_dir[rows])
         self.known[rows] |= both

@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import correct, estimate, fit, paper, track
+from edge.core import correct, estimate, fit, paper, smooth, track
 from edge.core.frame import MAX_BODIES, Body, F, Frame, I, N, T
 from edge.core.topology import Topology
 
@@ -128,7 +128,7 @@ class SensorPipeline:
             xyz.append(body.xyz)
             st.append(body.state)
         if rows:
-            self._measure(np.array(rows, dtype=np.intp), np.stack(xyz), np.stack(st),
+            self._measure(smooth.as_rows(np.array(rows, dtype=np.intp)), np.stack(xyz), np.stack(st),
                           frame.t, arrival)
         return None
 
@@ -157,7 +157,7 @@ class SensorPipeline:
             if announce:
                 self.pending_lost.append(body_id)
 
-    def _measure(self, rows: npt.NDArray[np.intp], xyz: Array, st: npt.NDArray[np.int8],
+    def _measure(self, rows: smooth.Rows, xyz: Array, st: npt.NDArray[np.int8],
                  t: float, arrival: float) -> None:
         """The K bodies of one frame: correct, then filter, all at once."""
         bad = np.logical_or(~np.isfinite(xyz).all(axis=-1), (np.abs(xyz) > FAR).any(axis=-1))
@@ -169,6 +169,7 @@ class SensorPipeline:
         out = self.tracker.update(rows, z, out, t, arrival, self.offset or 0.0)
         broken = ~np.isfinite(self.tracker.bank.x[rows]).all(axis=(1, 2))
         if broken.any():  # never poisoned: start those filters again from the next frame
+            rows = smooth.index(rows)
             self.tracker.fresh[rows[broken]] = True
             self.tracker.bank.x[rows[broken]] = 0.0
             self.tracker.bank.v[rows[broken]] = 0.0
@@ -176,7 +177,7 @@ class SensorPipeline:
         self.arrived[rows] = arrival
 
     # -- output --------------------------------------------------------------------------
-    def _fit(self, rows: npt.NDArray[np.intp], pos: Array, var: Array, now: float) -> Array:
+    def _fit(self, rows: smooth.Rows, pos: Array, var: Array, now: float) -> Array:
         """Hold the bones at their learned lengths, moving each joint by its uncertainty."""
         cfg = self.cfg
         st = self.state[rows]
@@ -203,7 +204,7 @@ class SensorPipeline:
         # a tracked joint (moved only when bone_fit allows) takes its correction at once
         return pos + np.where(tracked[..., None], delta, smooth)
 
-    def _limit(self, rows: npt.NDArray[np.intp], pos: Array, now: float) -> Array:
+    def _limit(self, rows: smooth.Rows, pos: Array, now: float) -> Array:
         """Show no joint moving faster than ``max_speed``: a larger step since the last tick
         (a filter taking up a relocated joint, a glitch let through) is spread over frames,
         X = X′ + (X − X′) min(1, v_max Δt / |X − X′|)."""
@@ -234,7 +235,7 @@ class SensorPipeline:
         bodies: list[Body] = []
         t_out = self.last_t or 0.0
         if live:
-            rows = np.array(live, dtype=np.intp)
+            rows = smooth.as_rows(np.array(live, dtype=np.intp))
             lead = cfg.lead if self.edge else 0.0
             target = now - (self.offset or 0.0) + lead  # the instant on the sensor clock
             pos, var, t_pose = self.tracker.pose(rows, target, now)

@@ -23,6 +23,22 @@ Mask = npt.NDArray[np.bool_]
 Rows = slice | npt.NDArray[np.intp]
 
 
+def as_rows(rows: npt.NDArray[np.intp]) -> Rows:
+    """Slot rows as a slice when they are contiguous and ascending (a slice reads and writes
+    views; an index array gathers copies), else the index array itself."""
+    r = rows.tolist()
+    if r and r == list(range(r[0], r[0] + len(r))):
+        return slice(r[0], r[0] + len(r))
+    return rows
+
+
+def index(rows: Rows) -> npt.NDArray[np.intp]:
+    """Slot rows as an index array (for masking)."""
+    if isinstance(rows, slice):
+        return np.arange(rows.start, rows.stop, dtype=np.intp)
+    return rows
+
+
 def predict(x: Array, v: Array, P: Array, dt: Array | float, q: Array
             ) -> tuple[Array, Array, Array]:
     """Propagate by ``dt`` (s, scalar or (…,)) under process noise ``q`` (…,J).

@@ -20,7 +20,7 @@ from edge.core.frame import E, F, I, T
 from edge.core.topology import GROUPS, Topology
 
 Array = npt.NDArray[np.float64]
-Rows = npt.NDArray[np.intp]
+Rows = smooth.Rows
 
 INIT_POS = 0.05  # m: edge's uncertainty of a body's first position
 ADAPT_CAP = 3.0  # speed raises the process noise to at most 1 + this many times
@@ -102,11 +102,11 @@ class Tracker:
         states to show (a joint the gate refused is shown as estimated)."""
         cfg, bank = self.cfg, self.bank
         r2 = self.noise(rows, state)
-        new = self.fresh[rows]
+        new = self.fresh[rows].copy()
         if new.any():  # a body just appeared, or the clock jumped
             # edge does not take a first frame at its word (it may hold a glitch): the start
             # position gets at least INIT_POS of uncertainty, so the next frames can pull it
-            r = rows[new]
+            r = smooth.index(rows)[new]
             bank.start(r, z[new], np.maximum(r2[new], INIT_POS**2) if self.edge else r2[new])
             self.fresh[r] = False
             self.blend_x[r] = 0.0
@@ -115,7 +115,7 @@ class Tracker:
             if new.all():
                 return state
             old = ~new
-            rows, z, r2, part = rows[old], z[old], r2[old], state[old].copy()
+            rows, z, r2, part = smooth.index(rows)[old], z[old], r2[old], state[old].copy()
         else:
             old = None
             part = state.copy()
@@ -127,7 +127,7 @@ class Tracker:
         if self.edge:
             g = self.gain[rows][:, self.gi]  # (K,J)
             vdt = bank.v[rows] * dt[:, None, None]  # the step at full velocity, v dt
-            seen = bank.x[rows]
+            seen = bank.x[rows].copy()  # before the prediction moves it
             # (K,J) the wander over dt, of what the sensor tracks: an estimate does not wander
             w = self.wg[rows][:, self.gi] * dt[:, None] * ((part == T) | (part == F))
             self._predict(rows, dt, q, np.ones_like(g) if FULL_CV else g, w)
