@@ -120,25 +120,46 @@ class Tracker:
             old = None
             part = state.copy()
         dt = np.maximum(t - self.tf[rows], 1e-4)
-        q = self.q
-        if self.edge and cfg.adapt_speed > 0:  # q (1 + min(|v|²/a², 3)): fast joints turn
-            v = bank.v[rows]  # faster; capped, or noise in v would feed itself through q
-            q = np.minimum(np.einsum("kjd,kjd->kj", v, v) * self.q_speed, self.q_cap) + self.q
         if self.edge:
-            g = self.gain[rows][:, self.gi]  # (K,J)
-            vdt = bank.v[rows] * dt[:, None, None]  # the step at full velocity, v dt
-            seen = bank.x[rows].copy()  # before the prediction moves it
-            # (K,J) the wander over dt, of what the sensor tracks: an estimate does not wander
-            w = self.wg[rows][:, self.gi] * dt[:, None] * ((part == T) | (part == F))
-            self._predict(rows, dt, q, np.ones_like(g) if FULL_CV else g, w)
+            part = self._filter(rows, z, r2, part, dt, t, arrival, offset)
         else:
-            bank.predict(rows, dt, q)
-        y, S, d2 = bank.innovation(rows, z, r2)
-        far = d2 > self.gate2 if self.edge and cfg.gate > 0 else np.zeros(d2.shape, bool)
-        if self.edge:
-            self._learn_noise(rows, z, part == T, dt)
-            self._learn_wander(rows, y, S - r2 - w, (part == T) & ~far, dt)
-            self._learn_gain(rows, vdt, z - seen, (part == T) & ~far, dt)
+            bank.predict(rows, dt, self.q)
+            y, S, _ = bank.innovation(rows, z, r2)
+            bank.update(rows, y, S, None)
+        self.tf[rows] = t
+        if old is None:
+            return part
+        out = state.copy()
+        out[old] = part
+        return out
+
+    def _filter(self, rows: Rows, z: Array, r2: Array, part: npt.NDArray[np.int8], dt: Array,
+                t: float, arrival: float, offset: float) -> npt.NDArray[np.int8]:
+        """edge's predict → learn → gate → update → blend of the K bodies not starting now."""
+        cfg, bank, gi = self.cfg, self.bank, self.gi
+        q = self.q
+        v = bank.v[rows]
+        if cfg.adapt_speed > 0:  # q (1 + min(|v|²/a², 3)): fast joints turn faster; capped,
+            # or noise in v would feed itself through q
+            q = np.minimum(np.einsum("kjd,kjd->kj", v, v) * self.q_speed, self.q_cap) + self.q
+        e = dt[:, None]
+        vdt = v * e[..., None]  # the step at full velocity, v dt
+        moved = z - bank.x[rows]  # z − x, before the prediction moves x
+        tr = part == T
+        # (K,J) the wander over dt, of what the sensor tracks: an estimate does not wander
+        own_w = self.wg[rows][:, gi] * e
+        w = own_w * (tr | (part == F))
+        self._predict(rows, e, q, None if FULL_CV else self.gain[rows][:, gi] * e, w)
+        y = z - bank.x[rows]
+        S = bank.pp[rows] + r2
+        yy = np.einsum("kjd,kjd->kj", y, y)
+        d2 = yy / S
+        far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
+        a0 = (1.0 - np.exp(-dt / NOISE_TAU))[:, None]
+        self._learn_noise(rows, z, tr, a0)
+        use = tr & ~far
+        self._learn_wander(rows, yy, S - r2 - w, use, dt, own_w, a0)
+        self._learn_gain(rows, vdt, moved, use, a0)
         if far.any():
             # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
             # S' = S max(1, d²/gate²), so its pull k·y shrinks as 1/|y| (a glitch moves
@@ -146,28 +167,23 @@ class Tracker:
             # uncertain); joints pulled less than a quarter of the way are shown as estimated
             S = S * np.maximum(d2 * (1.0 / self.gate2), 1.0)
             part[d2 > 4.0 * self.gate2] = E
-        if self.edge and cfg.gate > 0:
+        if cfg.gate > 0:
             # a jump far beyond the noise is followed but not extrapolated: the velocity takes
             # it as if VEL_GATE times further off (the velocity's own soft gate)
             k0, k1 = self._update(rows, y, S, np.maximum(d2 * (VEL_GATE**2 / self.gate2), 1.0))
         else:
             k0, k1 = bank.update(rows, y, S, None)
-        if self.edge and cfg.blend > 0:
+        if cfg.blend > 0:
             # the shown pose would jump by Δ = (k0 + k1 h) y at the next tick; instead it
             # carries −Δ, decaying with time constant ``blend``
             h = min(max(arrival - offset + cfg.lead - t, 0.0), cfg.max_predict)
             age = np.maximum(arrival - self.blend_t[rows], 0.0)
             blend = self.blend_x[rows] * np.exp(-age / cfg.blend)[:, None, None]
-            gh = h * self.gain[rows][:, self.gi] if self.edge else h
+            gh = h * self.gain[rows][:, gi]
             blend -= (k0 + gh * k1)[..., None] * y
             self.blend_x[rows] = blend
             self.blend_t[rows] = arrival
-        self.tf[rows] = t
-        if old is None:
-            return part
-        out = state.copy()
-        out[old] = part
-        return out
+        return part
 
     def _update(self, rows: Rows, y: Array, S: Array, slow: Array) -> tuple[Array, Array]:
         """``KalmanBank.update`` with the velocity gain divided by ``slow`` (K,J):
@@ -183,74 +199,78 @@ class Tracker:
         bank.pp[rows] = pp * (1.0 - k0)
         return k0, k1
 
-    def _predict(self, rows: Rows, dt: Array, q: Array, g: Array, w: Array) -> None:
-        """Predict with the velocity taken at gain g (K,J): F = [[1, g dt], [0, 1]],
-        x = x + g v dt;  P = F P Fᵀ + Q, where Q adds the readings' wander ``w`` (K,J) m² to
-        the position."""
+    def _predict(self, rows: Rows, e: Array, q: Array, ge: Array | None, w: Array) -> None:
+        """Predict with the velocity taken at gain g (K,J) over dt, ``e = dt`` (K,1) and
+        ``ge = g dt`` (None: g = 1): F = [[1, g dt], [0, 1]], x = x + g v dt;
+        P = F P Fᵀ + Q, where Q adds the readings' wander ``w`` (K,J) m² to the position."""
         bank = self.bank
-        e = dt[:, None]
-        ge = g * e
+        if ge is None:
+            ge = e
         pp, pv, vv = bank.pp[rows], bank.pv[rows], bank.vv[rows]
         qd = q * e
         bank.pp[rows] = pp + ge * (2.0 * pv + ge * vv) + qd * e * e / 3.0 + w
         bank.pv[rows] = pv + ge * vv + 0.5 * qd * e
         bank.vv[rows] = vv + qd
-        bank.x[rows] += bank.v[rows] * ge[..., None]
+        x = bank.x[rows]
+        x += bank.v[rows] * ge[..., None]
+        if not isinstance(rows, slice):
+            bank.x[rows] = x
 
     def _learn_gain(self, rows: Rows, unit: Array, moved: Array, use: npt.NDArray[np.bool_],
-                    dt: Array) -> None:
+                    a: Array) -> None:
         """The prediction gain per group that would have predicted the new measurements
         best: g = Σ (v dt)·(z − x) / Σ |v dt|², over the group's tracked joints, followed with
-        time constant ``NOISE_TAU``, within [0, 1]. Where the sensor's reading wanders more
-        than it moves (feet of a person standing) g falls to 0 and the last reading is the
-        best guess; where people move it rises."""
+        time constant ``NOISE_TAU`` (``a`` (K,1) = 1 − e^(−dt/τ)), within [0, 1]. Where the
+        sensor's reading wanders more than it moves (feet of a person standing) g falls to 0
+        and the last reading is the best guess; where people move it rises."""
         num = np.einsum("kjd,kjd->kj", unit, moved) * use @ self.onehot
         den = np.einsum("kjd,kjd->kj", unit, unit) * use @ self.onehot
-        a = (1.0 - np.exp(-dt / NOISE_TAU))[:, None]
-        gn = self.g_num[rows] + a * (num - self.g_num[rows])
-        gd = self.g_den[rows] + a * (den - self.g_den[rows])
+        gn0, gd0 = self.g_num[rows], self.g_den[rows]
+        gn = gn0 + a * (num - gn0)
+        gd = gd0 + a * (den - gd0)
         self.g_num[rows], self.g_den[rows] = gn, gd
         self.gain[rows] = np.where(gd > 1e-12, np.clip(gn / np.maximum(gd, 1e-30), GAIN_MIN, 1.0),
                                    self.gain[rows])
 
-    def _learn_wander(self, rows: Rows, y: Array, prior: Array, use: npt.NDArray[np.bool_],
-                      dt: Array) -> None:
+    def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: npt.NDArray[np.bool_],
+                      dt: Array, own: Array, a0: Array) -> None:
         """How fast the readings wander beyond the motion model, per group (covariance
         matching): for a filter that fits its data E[|y|²/3] = P⁻ + r², so the excess
         |y|²/3 − r² − P⁻(without wander) over dt is a sample of the wander rate, m²/s,
         followed with time constant ``NOISE_TAU`` (clipped like the noise). A Kinect's reading
         of a joint drifts by centimetres over seconds, slowly enough that the withheld frame
-        shares it: the filter must follow it, not average it away."""
+        shares it: the filter must follow it, not average it away. ``yy`` (K,J) is |y|²,
+        ``own`` (K,J) the current wander over dt, ``a0`` (K,1) = 1 − e^(−dt/τ)."""
         wg = self.wg[rows]
         r2 = self.r2g[rows][:, self.gi]
-        own = wg[:, self.gi] * dt[:, None]
-        excess = np.einsum("kjd,kjd->kj", y, y) * (1.0 / 3.0) - r2 - prior
+        excess = yy * (1.0 / 3.0) - r2 - prior
         sample = np.minimum(np.maximum(excess, 0.0), CLIP * np.maximum(own, r2)) * use
         n = use @ self.onehot
         mean = (sample @ self.onehot) / np.maximum(n, 1.0) / dt[:, None]
-        a = (1.0 - np.exp(-dt / NOISE_TAU))[:, None] * (n > 0)
+        a = a0 * (n > 0)
         wg += a * (mean - wg)
         self.wg[rows] = np.minimum(wg, WANDER_MAX)
 
-    def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], dt: Array
+    def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], a0: Array
                      ) -> None:
         """The white part of the measurement noise, per group, from the steps between
         measurements: for a reading that is motion (or slow wander) plus white noise of
         variance r² per axis, two successive steps d_k = z_k − z_{k−1} share one noise sample
         with opposite signs, so E[d_k · d_{k−1}] = −3 r² + (motion, which only raises it):
         r² ≈ −mean(d_k · d_{k−1})/3 over the group's joints tracked in all three frames,
-        followed with time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` r²). Motion
-        makes it err low, towards following the sensor, never towards lag."""
+        followed with time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` r²; ``a0``
+        (K,1) = 1 − e^(−dt/τ)). Motion makes it err low, towards following the sensor, never
+        towards lag."""
         d = z - self.z_last[rows]
         use = tracked & self.t_last[rows]
-        both = use & self.t_prev(rows)
+        both = use & self.t_prev_[rows]
         r2g = self.r2g[rows]  # (K,G)
         own = r2g[:, self.gi]
         sample = -np.einsum("kjd,kjd->kj", d, self.d_last[rows]) * (1.0 / 3.0)
         sample = np.minimum(np.maximum(sample, 0.0), CLIP * own) * both
         n = both @ self.onehot  # (K,G) joints per group
         mean = (sample @ self.onehot) / np.maximum(n, 1.0)
-        a = (1.0 - np.exp(-dt / NOISE_TAU))[:, None] * (n > 0)
+        a = a0 * (n > 0)
         r2g += a * (mean - r2g)
         self.r2g[rows] = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
         self.z_last[rows] = z
