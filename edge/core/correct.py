@@ -150,8 +150,10 @@ def with_mirror(L: Array, n: Array, body_dir: Array, known: Mask, tb: Tables,
     """Fill bones never seen from their left/right twin (the body is symmetric to a per cent
     or two): its length once the twin has ``trust`` samples, and its direction in the body
     frame mirrored (body x flipped). Returns (L, has a length, body_dir, known) (K,B…)."""
-    m = tb.mirror
     own = n > 0
+    if own.all() and known.all():  # nothing to lend
+        return L, own, body_dir, known
+    m = tb.mirror
     twin = (n[:, m] >= trust) & ~own
     L = np.where(twin, L[:, m], L)
     flip = body_dir[:, m] * np.array([-1.0, 1.0, 1.0])

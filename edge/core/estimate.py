@@ -70,6 +70,8 @@ class Proportions:
         from edge.core.fit import LOOSE
 
         L, n = self.length[rows], self.seen[rows]
+        if n.min() > 0:  # every bone has its own length
+            return L, np.where(L > 0, self.cfg.bone_tolerance * L, LOOSE)
         m = self.tb.mirror
         twin = (n[:, m] >= TRUST) & (n <= 0)
         L = np.where(twin, L[:, m], L)
@@ -101,8 +103,12 @@ class Proportions:
         u_now = np.matmul(bones, rot)
         u_now /= np.maximum(length, 1e-9)[..., None]
         body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
-        k, b = np.nonzero(both)
-        self.snap[smooth.index(rows)[k], b] = u_now[k]  # every bone's direction as this one is seen
+        # every bone's direction as this one is seen: snap[r, b] = u_now[k] where both[k, b]
+        if isinstance(rows, slice):
+            np.copyto(self.snap[rows], u_now[:, None], where=both[:, :, None, None])
+        else:
+            k, b = np.nonzero(both)
+            self.snap[rows[k], b] = u_now[k]
         known = self.known[rows] | both
         self.body_dir[rows], self.known[rows] = body_dir, known
         # 3. states: fitted (F) where a tracked bone's measured length is off by more than the

@@ -160,15 +160,16 @@ class SensorPipeline:
     def _measure(self, rows: smooth.Rows, xyz: Array, st: npt.NDArray[np.int8],
                  t: float, arrival: float) -> None:
         """The K bodies of one frame: correct, then filter, all at once."""
-        bad = np.logical_or(~np.isfinite(xyz).all(axis=-1), (np.abs(xyz) > FAR).any(axis=-1))
-        if bad.any():  # not a measurement: not tracked, at the origin
-            xyz = np.where(bad[..., None], 0.0, xyz)
+        if not np.abs(xyz).max() <= FAR:  # (NaN fails this too) some are not measurements:
+            bad = np.logical_or(~np.isfinite(xyz).all(axis=-1), (np.abs(xyz) > FAR).any(axis=-1))
+            xyz = np.where(bad[..., None], 0.0, xyz)  # not tracked, at the origin
             st = np.where(bad, N, st).astype(np.int8)
         stage = self.proportions if self.edge else self.paper
         z, out = stage.correct(rows, xyz, st)
         out = self.tracker.update(rows, z, out, t, arrival, self.offset or 0.0)
-        broken = ~np.isfinite(self.tracker.bank.x[rows]).all(axis=(1, 2))
-        if broken.any():  # never poisoned: start those filters again from the next frame
+        x = self.tracker.bank.x[rows]
+        if not np.isfinite(x.sum()):  # never poisoned: start those filters again from the
+            broken = ~np.isfinite(x).all(axis=(1, 2))  # next frame
             rows = smooth.index(rows)
             self.tracker.fresh[rows[broken]] = True
             self.tracker.bank.x[rows[broken]] = 0.0

@@ -88,22 +88,28 @@ class Tracker:
 
     def noise(self, rows: Rows, state: npt.NDArray[np.int8]) -> Array:
         """Measurement variance per axis (K,J), m², by corrected state."""
+        return self._noise(rows, state)[0]
+
+    def _noise(self, rows: Rows, state: npt.NDArray[np.int8]
+               ) -> tuple[Array, Array | None, npt.NDArray[np.bool_]]:
+        """``noise``, with the learned tracked-joint variance per joint (K,J) (None for the
+        paper) and the mask of joints the sensor saw (T or F) it was made from."""
         cfg = self.cfg
-        if self.edge:
-            tracked = self.r2g[rows][:, self.gi]
-        else:
-            tracked = np.full(state.shape, cfg.noise_tracked**2)
-        r2 = np.where((state == T) | (state == F), tracked, cfg.noise_estimated**2)
-        return np.where(state == I, np.maximum(cfg.noise_inferred**2, 4.0 * tracked), r2)
+        own = self.r2g[rows][:, self.gi] if self.edge else None
+        tracked = own if own is not None else np.full(state.shape, cfg.noise_tracked**2)
+        seen = (state == T) | (state == F)
+        r2 = np.where(seen, tracked, cfg.noise_estimated**2)
+        return np.where(state == I, np.maximum(cfg.noise_inferred**2, 4.0 * tracked), r2), own, seen
 
     def update(self, rows: Rows, z: Array, state: npt.NDArray[np.int8], t: float,
                arrival: float, offset: float) -> npt.NDArray[np.int8]:
         """Filter the K bodies' measurements ``z`` (K,J,3) captured at ``t``; returns the
         states to show (a joint the gate refused is shown as estimated)."""
         cfg, bank = self.cfg, self.bank
-        r2 = self.noise(rows, state)
-        new = self.fresh[rows].copy()
-        if new.any():  # a body just appeared, or the clock jumped
+        r2, own, seen = self._noise(rows, state)
+        new = self.fresh[rows]
+        if new.any():
+            new = new.copy()  # a body just appeared, or the clock jumped
             # edge does not take a first frame at its word (it may hold a glitch): the start
             # position gets at least INIT_POS of uncertainty, so the next frames can pull it
             r = smooth.index(rows)[new]
@@ -116,12 +122,15 @@ class Tracker:
                 return state
             old = ~new
             rows, z, r2, part = smooth.index(rows)[old], z[old], r2[old], state[old].copy()
+            seen = seen[old]
+            own = None if own is None else own[old]
         else:
             old = None
             part = state.copy()
         dt = np.maximum(t - self.tf[rows], 1e-4)
         if self.edge:
-            part = self._filter(rows, z, r2, part, dt, t, arrival, offset)
+            assert own is not None
+            part = self._filter(rows, z, r2, part, dt, t, arrival, offset, own, seen)
         else:
             bank.predict(rows, dt, self.q)
             y, S, _ = bank.innovation(rows, z, r2)
@@ -134,8 +143,11 @@ class Tracker:
         return out
 
     def _filter(self, rows: Rows, z: Array, r2: Array, part: npt.NDArray[np.int8], dt: Array,
-                t: float, arrival: float, offset: float) -> npt.NDArray[np.int8]:
-        """edge's predict → learn → gate → update → blend of the K bodies not starting now."""
+                t: float, arrival: float, offset: float, own: Array, seen: npt.NDArray[np.bool_]
+                ) -> npt.NDArray[np.int8]:
+        """edge's predict → learn → gate → update → blend of the K bodies not starting now
+        (``own`` (K,J) the learned tracked-joint variance, ``seen`` the joints tracked or
+        fitted)."""
         cfg, bank, gi = self.cfg, self.bank, self.gi
         q = self.q
         v = bank.v[rows]
@@ -148,7 +160,7 @@ class Tracker:
         tr = part == T
         # (K,J) the wander over dt, of what the sensor tracks: an estimate does not wander
         own_w = self.wg[rows][:, gi] * e
-        w = own_w * (tr | (part == F))
+        w = own_w * seen
         self._predict(rows, e, q, None if FULL_CV else self.gain[rows][:, gi] * e, w)
         y = z - bank.x[rows]
         S = bank.pp[rows] + r2
@@ -156,7 +168,7 @@ class Tracker:
         d2 = yy / S
         far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
         a0 = (1.0 - np.exp(-dt / NOISE_TAU))[:, None]
-        self._learn_noise(rows, z, tr, a0)
+        self._learn_noise(rows, z, tr, a0, own)
         use = tr & ~far
         self._learn_wander(rows, yy, S - r2 - w, use, dt, own_w, a0)
         self._learn_gain(rows, vdt, moved, use, a0)
@@ -229,8 +241,8 @@ class Tracker:
         gn = gn0 + a * (num - gn0)
         gd = gd0 + a * (den - gd0)
         self.g_num[rows], self.g_den[rows] = gn, gd
-        self.gain[rows] = np.where(gd > 1e-12, np.clip(gn / np.maximum(gd, 1e-30), GAIN_MIN, 1.0),
-                                   self.gain[rows])
+        g = np.minimum(np.maximum(gn / np.maximum(gd, 1e-30), GAIN_MIN), 1.0)  # clip
+        self.gain[rows] = np.where(gd > 1e-12, g, self.gain[rows])
 
     def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: npt.NDArray[np.bool_],
                       dt: Array, own: Array, a0: Array) -> None:
@@ -251,8 +263,8 @@ class Tracker:
         wg += a * (mean - wg)
         self.wg[rows] = np.minimum(wg, WANDER_MAX)
 
-    def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], a0: Array
-                     ) -> None:
+    def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], a0: Array,
+                     own: Array) -> None:
         """The white part of the measurement noise, per group, from the steps between
         measurements: for a reading that is motion (or slow wander) plus white noise of
         variance r² per axis, two successive steps d_k = z_k − z_{k−1} share one noise sample
@@ -264,8 +276,7 @@ class Tracker:
         d = z - self.z_last[rows]
         use = tracked & self.t_last[rows]
         both = use & self.t_prev_[rows]
-        r2g = self.r2g[rows]  # (K,G)
-        own = r2g[:, self.gi]
+        r2g = self.r2g[rows]  # (K,G); own (K,J) is it by joint
         sample = -np.einsum("kjd,kjd->kj", d, self.d_last[rows]) * (1.0 / 3.0)
         sample = np.minimum(np.maximum(sample, 0.0), CLIP * own) * both
         n = both @ self.onehot  # (K,G) joints per group
