@@ -22,6 +22,7 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
+from edge.core import smooth
 from edge.core.frame import T
 from edge.core.topology import Topology
 
@@ -40,13 +41,13 @@ def bone_vectors(xyz: Array, topo: Topology) -> Array:
 
 def lengths(bones: Array) -> Array:
     """(K,B,3) → (K,B) Euclidean lengths, m."""
-    out: Array = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    out: Array = np.sqrt(smooth.dot(bones, bones))
     return out
 
 
 def unit(v: Array, eps: float = 1e-9) -> Array:
     """Normalise the last axis; zero vectors stay zero."""
-    n = np.sqrt(np.einsum("...d,...d->...", v, v))[..., None]
+    n = np.sqrt(smooth.dot(v, v))[..., None]
     out: Array = v / np.maximum(n, eps)
     return out
 
@@ -289,11 +290,11 @@ def swing(a: Array, b: Array, v: Array) -> Array:
     the rotation is undefined: |s (a+b)| ≤ 2 |v|.
     """
     ab = a + b
-    c = np.einsum("kbd,kbd->kb", a, b)
+    c = smooth.dot(a, b)
     c += 1.0
-    s = np.einsum("kbd,kbd->kb", ab, v)
+    s = smooth.dot(ab, v)
     s /= np.maximum(c, 1e-9)
-    av = np.einsum("kbd,kbd->kb", a, v)
+    av = smooth.dot(a, v)
     av *= 2.0
     out: Array = v - s[..., None] * ab
     out += av[..., None] * b
@@ -330,13 +331,13 @@ def hold_lengths(pos: Array, lo: Array, hi: Array, tb: Tables, prev: Array | Non
     shown last, when given.
     """
     bones = pos[:, tb.child_sel] - np.take(pos, tb.parent, axis=1)
-    ln = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    ln = np.sqrt(smooth.dot(bones, bones))
     if prev is not None:
         short = ln < SHORT * lo
         if short.any():
             old = prev[:, tb.child_sel] - np.take(prev, tb.parent, axis=1)
             bones = np.where(short[..., None], old, bones)
-            ln = np.where(short, np.sqrt(np.einsum("kbd,kbd->kb", old, old)), ln)
+            ln = np.where(short, np.sqrt(smooth.dot(old, old)), ln)
     scale = np.minimum(np.maximum(ln, lo), hi)
     scale /= np.maximum(ln, 1e-12)
     bones *= scale[..., None]
@@ -366,7 +367,7 @@ def paper_positions(xyz: Array, tracked: Mask, mean: Array, has: Mask, filled: M
         c, p = topo.bone_child[level], topo.bone_parent[level]
         P = X[:, p]
         d = xyz[:, c] - P
-        ln = np.sqrt(np.einsum("kbd,kbd->kb", d, d))
+        ln = np.sqrt(smooth.dot(d, d))
         m = mean[:, level]
         f = tracked[:, c] & has[:, level] & filled[:, level] & (np.abs(ln - m) > tolerance * m)
         fitted = P + d * (m / np.maximum(ln, 1e-9))[..., None]

@@ -27,6 +27,7 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
+from edge.core import smooth
 from edge.core.correct import Tables
 
 Array = npt.NDArray[np.float64]
@@ -56,7 +57,7 @@ def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
     out = pos
     for _ in range(iters):
         bones = out[:, tb.child_sel] - np.take(out, tb.parent, axis=1)
-        ln = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+        ln = np.sqrt(smooth.dot(bones, bones))
         u = bones / np.maximum(ln, 1e-9)[..., None]
         M = nwn * np.matmul(u, np.swapaxes(u, -1, -2))  # (N W Nᵀ) ⊙ (U Uᵀ)
         M[:, np.arange(tb.n_bones), np.arange(tb.n_bones)] += sigma * sigma
@@ -65,7 +66,7 @@ def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
         out = out + delta
     if cap is not None:
         d = out - pos
-        n = np.sqrt(np.einsum("kjd,kjd->kj", d, d))
+        n = np.sqrt(smooth.dot(d, d))
         scale = np.minimum(cap / np.maximum(n, 1e-12), 1.0)
         out = pos + d * scale[..., None]
     return out

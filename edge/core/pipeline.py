@@ -215,7 +215,7 @@ class SensorPipeline:
         # (K,) reach this tick; a body shown for the first time is not limited
         reach = np.where(np.isfinite(dt), np.minimum(np.maximum(dt, 0.0), 0.1), np.inf)
         reach *= self.cfg.max_speed
-        d = np.sqrt(np.einsum("kjd,kjd->kj", step, step))
+        d = np.sqrt(smooth.dot(step, step))
         over = d > reach[:, None]
         if over.any():
             scale = np.where(over, reach[:, None] / np.maximum(d, 1e-12), 1.0)

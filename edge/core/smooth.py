@@ -23,6 +23,18 @@ Mask = npt.NDArray[np.bool_]
 Rows = slice | npt.NDArray[np.intp]
 
 
+if hasattr(np, "vecdot"):  # numpy ≥ 2: a third of einsum's call overhead
+    def dot(a: Array, b: Array) -> Array:
+        """a · b over the last axis."""
+        out: Array = np.vecdot(a, b)
+        return out
+else:  # pragma: no cover - numpy 1.x
+    def dot(a: Array, b: Array) -> Array:
+        """a · b over the last axis."""
+        out: Array = np.einsum("...d,...d->...", a, b)
+        return out
+
+
 def as_rows(rows: npt.NDArray[np.intp]) -> Rows:
     """Slot rows as a slice when they are contiguous and ascending (a slice reads and writes
     views; an index array gathers copies), else the index array itself."""
@@ -61,7 +73,7 @@ def innovation(x: Array, P: Array, z: Array, r2: Array) -> tuple[Array, Array, A
     squared Mahalanobis distance ``d² = |y|² / S`` (…,J), χ² with 3 degrees of freedom."""
     y = z - x
     S = P[..., 0] + r2
-    d2 = np.einsum("...d,...d->...", y, y) / S
+    d2 = dot(y, y) / S
     return y, S, d2
 
 
@@ -175,7 +187,7 @@ class KalmanBank:
         """``y = z − x``, ``S = P_pp + r²`` and ``d² = |y|²/S`` for ``rows``."""
         y = z - self.x[rows]
         S = self.pp[rows] + r2
-        return y, S, np.einsum("kjd,kjd->kj", y, y) / S
+        return y, S, dot(y, y) / S
 
     def update(self, rows: Rows, y: Array, S: Array, use: Mask | None
                ) -> tuple[Array, Array]:

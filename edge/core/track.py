@@ -153,7 +153,7 @@ class Tracker:
         v = bank.v[rows]
         if cfg.adapt_speed > 0:  # q (1 + min(|v|²/a², 3)): fast joints turn faster; capped,
             # or noise in v would feed itself through q
-            q = np.minimum(np.einsum("kjd,kjd->kj", v, v) * self.q_speed, self.q_cap) + self.q
+            q = np.minimum(smooth.dot(v, v) * self.q_speed, self.q_cap) + self.q
         e = dt[:, None]
         vdt = v * e[..., None]  # the step at full velocity, v dt
         moved = z - bank.x[rows]  # z − x, before the prediction moves x
@@ -164,7 +164,7 @@ class Tracker:
         self._predict(rows, e, q, None if FULL_CV else self.gain[rows][:, gi] * e, w)
         y = z - bank.x[rows]
         S = bank.pp[rows] + r2
-        yy = np.einsum("kjd,kjd->kj", y, y)
+        yy = smooth.dot(y, y)
         d2 = yy / S
         far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
         a0 = (1.0 - np.exp(-dt / NOISE_TAU))[:, None]
@@ -235,8 +235,8 @@ class Tracker:
         time constant ``NOISE_TAU`` (``a`` (K,1) = 1 − e^(−dt/τ)), within [0, 1]. Where the
         sensor's reading wanders more than it moves (feet of a person standing) g falls to 0
         and the last reading is the best guess; where people move it rises."""
-        num = np.einsum("kjd,kjd->kj", unit, moved) * use @ self.onehot
-        den = np.einsum("kjd,kjd->kj", unit, unit) * use @ self.onehot
+        num = smooth.dot(unit, moved) * use @ self.onehot
+        den = smooth.dot(unit, unit) * use @ self.onehot
         gn0, gd0 = self.g_num[rows], self.g_den[rows]
         gn = gn0 + a * (num - gn0)
         gd = gd0 + a * (den - gd0)
@@ -277,7 +277,7 @@ class Tracker:
         use = tracked & self.t_last[rows]
         both = use & self.t_prev_[rows]
         r2g = self.r2g[rows]  # (K,G); own (K,J) is it by joint
-        sample = -np.einsum("kjd,kjd->kj", d, self.d_last[rows]) * (1.0 / 3.0)
+        sample = -smooth.dot(d, self.d_last[rows]) * (1.0 / 3.0)
         sample = np.minimum(np.maximum(sample, 0.0), CLIP * own) * both
         n = both @ self.onehot  # (K,G) joints per group
         mean = (sample @ self.onehot) / np.maximum(n, 1.0)
