@@ -152,8 +152,8 @@ def with_mirror(L: Array, n: Array, body_dir: Array, known: Mask, tb: Tables,
     or two): its length once the twin has ``trust`` samples, and its direction in the body
     frame mirrored (body x flipped). Returns (L, has a length, body_dir, known) (K,B…)."""
     own = n > 0
-    if own.all() and known.all():  # nothing to lend
-        return L, own, body_dir, known
+    if np.count_nonzero(own) == own.size and np.count_nonzero(known) == known.size:
+        return L, own, body_dir, known  # nothing to lend
     m = tb.mirror
     twin = (n[:, m] >= trust) & ~own
     L = np.where(twin, L[:, m], L)
@@ -175,7 +175,7 @@ def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, ra
     """
     W = first.shape[-1]
     early = n < W
-    if early.any():
+    if np.count_nonzero(early):
         add = use & early
         k, b = np.nonzero(add)
         first[k, b, n[k, b].astype(np.intp)] = length[k, b]
@@ -186,7 +186,7 @@ def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, ra
             L = L.copy()
             L[k, b] = srt[np.arange(len(k)), mid]
         use = use & ~early
-        if not use.any():
+        if not np.count_nonzero(use):
             return L, n
     lim = outlier * L
     pull = np.minimum(np.maximum(length - L, -lim), lim)

@@ -118,7 +118,7 @@ class Proportions:
         sub[both & (n0 > 0) & (np.abs(length - L) > cfg.tolerance * L)] = F
         Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
         hid = (st[:, child] == N) & known_h & has
-        if hid.any():
+        if np.count_nonzero(hid):
             xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
             sub[hid] = E
         out[:, child] = sub
@@ -138,7 +138,7 @@ class Proportions:
         # the anchor bone must be a limb bone (not the root), seen before, its parent end seen
         ok = tb.leads[ab] & hid & known[k, ab] & ~hidden[k, tb.parent[ab]]
         u = body_dir
-        if ok.any():
+        if np.count_nonzero(ok):
             then = self.snap[rows][k, tb.bones, ab]  # the anchor bone when this one was seen
             u = np.where(ok[..., None], correct.swing(then, u_now[k, ab], u), u)
         est = np.matmul(u, np.swapaxes(rot, -1, -2))  # d = R u

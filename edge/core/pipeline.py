@@ -183,10 +183,10 @@ class SensorPipeline:
         cfg = self.cfg
         st = self.state[rows]
         tracked = (st == T) | (st == F)  # T or F: the sensor saw it
-        if cfg.bone_fit <= 0.0 and tracked.all():
+        if cfg.bone_fit <= 0.0 and np.count_nonzero(tracked) == tracked.size:
             left = self.fit_x[rows]
             if np.abs(left).max() < 1e-4:  # nothing the fit may move, nothing left to settle
-                if left.any():
+                if np.count_nonzero(left):
                     self.fit_x[rows] = 0.0
                 return pos
         w = np.where(tracked, var, np.maximum(var, cfg.noise_estimated**2))
@@ -217,7 +217,7 @@ class SensorPipeline:
         reach *= self.cfg.max_speed
         d = np.sqrt(smooth.dot(step, step))
         over = d > reach[:, None]
-        if over.any():
+        if np.count_nonzero(over):
             scale = np.where(over, reach[:, None] / np.maximum(d, 1e-12), 1.0)
             pos = last + step * scale[..., None]
         self.shown[rows] = pos

@@ -58,10 +58,16 @@ class Tracker:
         self.g_num = np.zeros((slots, len(GROUPS)))
         self.g_den = np.zeros((slots, len(GROUPS)))
         self.gain = np.zeros((slots, len(GROUPS)))
+        # r2g and gain spread to the joints (S,J): kept beside the groups' values, so the
+        # hot path reads them as views instead of gathering them every frame
+        self.r2j = np.zeros((slots, J))
+        self.gain_j = np.zeros((slots, J))
         self.configure(cfg)
         self.r2g[:] = cfg.noise_tracked**2
         self.wg[:] = WANDER0
         self.gain[:] = GAIN0 if self.edge else 1.0
+        self.r2j[:] = cfg.noise_tracked**2
+        self.gain_j[:] = self.gain[0, 0]
 
     def configure(self, cfg: config.Pipeline) -> None:
         self.cfg = cfg
@@ -85,6 +91,8 @@ class Tracker:
         self.g_num[row] = 0.0
         self.g_den[row] = 0.0
         self.gain[row] = GAIN0 if self.edge else 1.0
+        self.r2j[row] = self.cfg.noise_tracked**2
+        self.gain_j[row] = self.gain[row, 0]
 
     def noise(self, rows: Rows, state: npt.NDArray[np.int8]) -> Array:
         """Measurement variance per axis (K,J), m², by corrected state."""
@@ -95,7 +103,7 @@ class Tracker:
         """``noise``, with the learned tracked-joint variance per joint (K,J) (None for the
         paper) and the mask of joints the sensor saw (T or F) it was made from."""
         cfg = self.cfg
-        own = self.r2g[rows][:, self.gi] if self.edge else None
+        own = self.r2j[rows] if self.edge else None
         tracked = own if own is not None else np.full(state.shape, cfg.noise_tracked**2)
         seen = (state == T) | (state == F)
         r2 = np.where(seen, tracked, cfg.noise_estimated**2)
@@ -108,7 +116,7 @@ class Tracker:
         cfg, bank = self.cfg, self.bank
         r2, own, seen = self._noise(rows, state)
         new = self.fresh[rows]
-        if new.any():
+        if np.count_nonzero(new):
             new = new.copy()  # a body just appeared, or the clock jumped
             # edge does not take a first frame at its word (it may hold a glitch): the start
             # position gets at least INIT_POS of uncertainty, so the next frames can pull it
@@ -118,7 +126,7 @@ class Tracker:
             self.blend_x[r] = 0.0
             self.blend_t[r] = arrival
             self.tf[r] = t
-            if new.all():
+            if np.count_nonzero(new) == new.size:
                 return state
             old = ~new
             rows, z, r2, part = smooth.index(rows)[old], z[old], r2[old], state[old].copy()
@@ -172,7 +180,7 @@ class Tracker:
         use = tr & ~far
         self._learn_wander(rows, yy, S - r2 - w, use, dt, own_w, a0)
         self._learn_gain(rows, vdt, moved, use, a0)
-        if far.any():
+        if np.count_nonzero(far):
             # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
             # S' = S max(1, d²/gate²), so its pull k·y shrinks as 1/|y| (a glitch moves
             # nothing, a real move is taken up over a few frames as the prediction grows
@@ -191,7 +199,7 @@ class Tracker:
             h = min(max(arrival - offset + cfg.lead - t, 0.0), cfg.max_predict)
             age = np.maximum(arrival - self.blend_t[rows], 0.0)
             blend = self.blend_x[rows] * np.exp(-age / cfg.blend)[:, None, None]
-            gh = h * self.gain[rows][:, gi]
+            gh = h * self.gain_j[rows]
             blend -= (k0 + gh * k1)[..., None] * y
             self.blend_x[rows] = blend
             self.blend_t[rows] = arrival
@@ -243,6 +251,7 @@ class Tracker:
         self.g_num[rows], self.g_den[rows] = gn, gd
         g = np.minimum(np.maximum(gn / np.maximum(gd, 1e-30), GAIN_MIN), 1.0)  # clip
         self.gain[rows] = np.where(gd > 1e-12, g, self.gain[rows])
+        self.gain_j[rows] = self.gain[rows][:, self.gi]
 
     def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: npt.NDArray[np.bool_],
                       dt: Array, own: Array, a0: Array) -> None:
@@ -254,7 +263,7 @@ class Tracker:
         shares it: the filter must follow it, not average it away. ``yy`` (K,J) is |y|²,
         ``own`` (K,J) the current wander over dt, ``a0`` (K,1) = 1 − e^(−dt/τ)."""
         wg = self.wg[rows]
-        r2 = self.r2g[rows][:, self.gi]
+        r2 = self.r2j[rows]
         excess = yy * (1.0 / 3.0) - r2 - prior
         sample = np.minimum(np.maximum(excess, 0.0), CLIP * np.maximum(own, r2)) * use
         n = use @ self.onehot
@@ -284,6 +293,7 @@ class Tracker:
         a = a0 * (n > 0)
         r2g += a * (mean - r2g)
         self.r2g[rows] = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
+        self.r2j[rows] = self.r2g[rows][:, self.gi]
         self.z_last[rows] = z
         self.d_last[rows] = np.where(use[..., None], d, 0.0)
         self.t_prev_[rows] = use
@@ -297,8 +307,7 @@ class Tracker:
         past each slot's newest frame), their variances (K,J) m², and the pose times (K,)."""
         cfg, bank = self.cfg, self.bank
         h = np.minimum(np.maximum(target - self.tf[rows], 0.0), cfg.max_predict)
-        g = self.gain[rows][:, self.gi] if self.edge else 1.0
-        e = h[:, None] * g
+        e = h[:, None] * self.gain_j[rows] if self.edge else h[:, None] * 1.0
         pos = bank.x[rows] + bank.v[rows] * e[..., None]  # x + g v h
         # P_pp(h) = P_pp + 2h P_pv + h² P_vv + q h³/3
         var = bank.pp[rows] + e * (2.0 * bank.pv[rows] + e * (bank.vv[rows] + self.q * e / 3.0))
@@ -309,6 +318,6 @@ class Tracker:
 
     def sigma(self, rows: Rows) -> Array:
         """(K,J) the learned measurement σ of each joint's group, m."""
-        return np.sqrt(self.r2g[rows][:, self.gi])
+        return np.sqrt(self.r2j[rows])
 
 
