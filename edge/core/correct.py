@@ -239,21 +239,19 @@ def body_axes_one(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_k
                   prev: Array, topo: Topology) -> Array:
     """``body_axes`` for one body (``xyz (J,3)``, ``hip_dir (2,3)``, ``prev (1,3,3)``) in plain
     floats: the same maths, a fraction of the calls."""
-    o, u, left, right = topo.frame_joints
-    st = state.tolist()
-    if st[o] != T or st[u] != T or (st[left] != T and st[right] != T):
+    ends = topo.frame_joints
+    so, su, sl, sr = state[list(ends)].tolist()
+    if so != T or su != T or (sl != T and sr != T):
         return prev
-    P = xyz.tolist()
-    po, pu = P[o], P[u]
+    po, pu, pl, pr = xyz[list(ends)].tolist()
     y0, y1, y2 = pu[0] - po[0], pu[1] - po[1], pu[2] - po[2]
     s = 1.0 / max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), 1e-9)
     y0, y1, y2 = y0 * s, y1 * s, y2 * s
     hd, hk = hip_dir.tolist(), hip_known.tolist()
     x0 = x1 = x2 = 0.0
-    for side, j, sign in ((0, left, -1.0), (1, right, 1.0)):
-        if st[j] != T:
+    for side, p, seen, sign in ((0, pl, sl == T, -1.0), (1, pr, sr == T, 1.0)):
+        if not seen:
             continue
-        p = P[j]
         d0, d1, d2 = p[0] - po[0], p[1] - po[1], p[2] - po[2]
         k = d0 * y0 + d1 * y1 + d2 * y2
         d0, d1, d2 = d0 - k * y0, d1 - k * y1, d2 - k * y2  # the part ⟂ y

@@ -86,11 +86,10 @@ class Proportions:
         child = tb.child_sel
         bones = correct.bone_vectors(xyz, topo)
         length = correct.lengths(bones)
-        tracked = st == T
-        both = tracked[:, child] & np.take(tracked, tb.parent, axis=1)
+        sc, sp = st[:, child], np.take(st, tb.parent, axis=1)  # the states at both ends
+        both = (sc == T) & (sp == T)
         # 1. bone lengths, learned where both ends are seen (tracked or inferred, not bunched)
-        seen = st > N
-        use = seen[:, child] & np.take(seen, tb.parent, axis=1)
+        use = (sc > N) & (sp > N)
         use &= (length > MIN_BONE) & (length < self.max_bone)
         L0, n0 = self.length[rows], self.seen[rows].copy()  # n0: before this frame
         first = self.first[rows]
@@ -117,7 +116,7 @@ class Proportions:
         sub = out[:, child]
         sub[both & (n0 > 0) & (np.abs(length - L) > cfg.tolerance * L)] = F
         Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
-        hid = (st[:, child] == N) & known_h & has
+        hid = (sc == N) & known_h & has
         if np.count_nonzero(hid):
             xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
             sub[hid] = E

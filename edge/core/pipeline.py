@@ -128,7 +128,7 @@ class SensorPipeline:
             xyz.append(body.xyz)
             st.append(body.state)
         if rows:
-            self._measure(smooth.as_rows(np.array(rows, dtype=np.intp)), np.stack(xyz), np.stack(st),
+            self._measure(smooth.as_rows(rows), np.stack(xyz), np.stack(st),
                           frame.t, arrival)
         return None
 
@@ -213,8 +213,9 @@ class SensorPipeline:
         dt = now - self.shown_t[rows]
         step = pos - last
         # (K,) reach this tick; a body shown for the first time is not limited
-        reach = np.where(np.isfinite(dt), np.minimum(np.maximum(dt, 0.0), 0.1), np.inf)
-        reach *= self.cfg.max_speed
+        vmax = self.cfg.max_speed
+        reach = np.array([min(max(d, 0.0), 0.1) * vmax if math.isfinite(d) else math.inf
+                          for d in dt.tolist()])
         d = np.sqrt(smooth.dot(step, step))
         over = d > reach[:, None]
         if np.count_nonzero(over):
@@ -236,7 +237,7 @@ class SensorPipeline:
         bodies: list[Body] = []
         t_out = self.last_t or 0.0
         if live:
-            rows = smooth.as_rows(np.array(live, dtype=np.intp))
+            rows = smooth.as_rows(live)
             lead = cfg.lead if self.edge else 0.0
             target = now - (self.offset or 0.0) + lead  # the instant on the sensor clock
             pos, var, t_pose = self.tracker.pose(rows, target, now)

@@ -35,13 +35,12 @@ else:  # pragma: no cover - numpy 1.x
         return out
 
 
-def as_rows(rows: npt.NDArray[np.intp]) -> Rows:
+def as_rows(rows: list[int]) -> Rows:
     """Slot rows as a slice when they are contiguous and ascending (a slice reads and writes
-    views; an index array gathers copies), else the index array itself."""
-    r = rows.tolist()
-    if r and r == list(range(r[0], r[0] + len(r))):
-        return slice(r[0], r[0] + len(r))
-    return rows
+    views; an index array gathers copies), else as an index array."""
+    if rows and rows[-1] - rows[0] == len(rows) - 1 and rows == list(range(rows[0], rows[-1] + 1)):
+        return slice(rows[0], rows[-1] + 1)
+    return np.array(rows, dtype=np.intp)
 
 
 def index(rows: Rows) -> npt.NDArray[np.intp]:
