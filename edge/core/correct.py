@@ -29,6 +29,7 @@ from edge.core.topology import Topology
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
 
+ONE_BY_ONE = 8  # body_axes: up to this many bodies, body_axes_one each beats the batch
 SHORT = 0.25  # hold_lengths: a bone shorter than this part of its length has lost its direction
 
 _LIMB_GROUPS = ("arm", "hand", "leg", "foot")
@@ -205,25 +206,33 @@ def body_axes(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known
     """
     if len(xyz) == 1:
         return body_axes_one(xyz[0], state[0], hip_dir[0], hip_known[0], prev, topo)
-    o, u, left, right = topo.frame_joints
-    y = xyz[:, u] - xyz[:, o]
-    y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-9)
-    d = np.stack([xyz[:, left] - xyz[:, o], xyz[:, right] - xyz[:, o]], axis=1)  # (K,2,3)
-    d = d - np.einsum("khd,kd->kh", d, y)[..., None] * y[:, None]  # part ⟂ y
-    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-    default = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # untaught: the hips along ±x
-    h = np.where(hip_known[..., None], hip_dir, default)
-    alpha = np.arctan2(h[..., 2], h[..., 0])
-    yd = _cross(np.broadcast_to(y[:, None], d.shape), d)
-    x_est = d * np.cos(alpha)[..., None] + yd * np.sin(alpha)[..., None]
-    tracked = state == T
-    w = tracked[:, [left, right]] & tracked[:, [o]]
-    x = np.einsum("kh,khd->kd", w.astype(np.float64), x_est)
-    nx = np.linalg.norm(x, axis=-1, keepdims=True)
-    x = x / np.maximum(nx, 1e-9)
-    rot = np.stack([x, y, _cross(x, y)], axis=-1)
-    ok = w.any(axis=1) & tracked[:, u] & tracked[:, o] & (nx[:, 0] > 0.5)
+    if len(xyz) <= ONE_BY_ONE:  # a few bodies: plain floats body by body cost less
+        return np.concatenate([body_axes_one(xyz[k], state[k], hip_dir[k], hip_known[k],
+                                             prev[k:k + 1], topo) for k in range(len(xyz))])
+    ends = list(topo.frame_joints)  # origin, up, left hip, right hip
+    P = xyz[:, ends]  # (K,4,3)
+    tracked = state[:, ends] == T  # (K,4)
+    y = P[:, 1] - P[:, 0]
+    y /= np.maximum(np.sqrt(smooth.dot(y, y)), 1e-9)[:, None]
+    d = P[:, 2:] - P[:, :1]  # (K,2,3) origin → each hip
+    d -= smooth.dot(d, y[:, None])[..., None] * y[:, None]  # part ⟂ y
+    d /= np.maximum(np.sqrt(smooth.dot(d, d)), 1e-9)[..., None]
+    h = np.where(hip_known[..., None], hip_dir, _UNTAUGHT)
+    alpha = np.arctan2(h[..., 2], h[..., 0])[..., None]
+    x_est = d * np.cos(alpha)
+    x_est += _cross(y[:, None], d) * np.sin(alpha)
+    w = tracked[:, 2:] & tracked[:, :1]  # (K,2) the hips that count
+    x = x_est[:, 0] * w[:, :1]
+    x += x_est[:, 1] * w[:, 1:]
+    nx = np.sqrt(smooth.dot(x, x))
+    x /= np.maximum(nx, 1e-9)[:, None]
+    rot = np.empty((len(xyz), 3, 3))
+    rot[..., 0], rot[..., 1], rot[..., 2] = x, y, _cross(x, y)
+    ok = (w[:, 0] | w[:, 1]) & tracked[:, 1] & tracked[:, 0] & (nx > 0.5)
     return np.where(ok[:, None, None], rot, prev)
+
+
+_UNTAUGHT = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # before a hip is learned: along ±x
 
 
 def _cross(a: Array, b: Array) -> Array:

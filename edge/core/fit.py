@@ -54,13 +54,14 @@ def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
     steps (the constraint is linearised around the current bones)."""
     inc = _incidence(tb)
     nwn = np.matmul(inc * w[:, None, :], inc.T)  # N W Nᵀ (K,B,B)
+    B = tb.n_bones
     out = pos
     for _ in range(iters):
         bones = out[:, tb.child_sel] - np.take(out, tb.parent, axis=1)
         ln = np.sqrt(smooth.dot(bones, bones))
         u = bones / np.maximum(ln, 1e-9)[..., None]
         M = nwn * np.matmul(u, np.swapaxes(u, -1, -2))  # (N W Nᵀ) ⊙ (U Uᵀ)
-        M[:, np.arange(tb.n_bones), np.arange(tb.n_bones)] += sigma * sigma
+        M.reshape(len(M), B * B)[:, ::B + 1] += sigma * sigma  # the diagonal, as a view
         lam = np.linalg.solve(M, (ln - L)[..., None])  # (A W Aᵀ + Σ) λ = ℓ − L
         delta = -w[..., None] * np.matmul(inc.T, lam * u)  # δ = −W Aᵀ λ
         out = out + delta
