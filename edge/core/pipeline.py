@@ -193,17 +193,27 @@ class SensorPipeline:
         w = np.where(st == I, np.maximum(var, cfg.noise_inferred**2), w)
         cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
         L, sigma = self.proportions.held(rows)
-        delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+        # a body whose every joint is tracked, with bone_fit 0, has cap 0 everywhere: its
+        # correction is exactly zero, so only the others go through the fit
+        need = (np.count_nonzero(tracked, axis=1) < tracked.shape[1]) | (cfg.bone_fit > 0.0)
+        if np.count_nonzero(need) == len(need):
+            delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+        else:
+            delta = np.zeros_like(pos)
+            if np.count_nonzero(need):
+                k = np.flatnonzero(need)
+                delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables,
+                                           cap[k]) - pos[k]
         # the correction of a joint the sensor did not track moves with the states around it
         # (a neighbour tracked, then inferred, takes its share, then not): it follows the fit
         # with time constant FIT_TAU instead of jumping
         age = now - self.fit_t[rows]
         keep = np.where(np.isfinite(age), np.exp(-np.maximum(age, 0.0) / FIT_TAU), 0.0)
-        smooth = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
-        self.fit_x[rows] = smooth
+        follow = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
+        self.fit_x[rows] = follow
         self.fit_t[rows] = now
         # a tracked joint (moved only when bone_fit allows) takes its correction at once
-        return pos + np.where(tracked[..., None], delta, smooth)
+        return pos + np.where(tracked[..., None], delta, follow)
 
     def _limit(self, rows: smooth.Rows, pos: Array, now: float) -> Array:
         """Show no joint moving faster than ``max_speed``: a larger step since the last tick
