@@ -178,8 +178,9 @@ class SensorPipeline:
         self.arrived[rows] = arrival
 
     # -- output --------------------------------------------------------------------------
-    def _fit(self, rows: smooth.Rows, pos: Array, var: Array, now: float) -> Array:
-        """Hold the bones at their learned lengths, moving each joint by its uncertainty."""
+    def _fit(self, rows: smooth.Rows, pos: Array, step: Array, now: float) -> Array:
+        """Hold the bones at their learned lengths, moving each joint by its uncertainty
+        (``step``: the prediction step of ``pos``, for its variance)."""
         cfg = self.cfg
         st = self.state[rows]
         tracked = (st == T) | (st == F)  # T or F: the sensor saw it
@@ -189,6 +190,7 @@ class SensorPipeline:
                 if np.count_nonzero(left):
                     self.fit_x[rows] = 0.0
                 return pos
+        var = self.tracker.variance(rows, step)
         w = np.where(tracked, var, np.maximum(var, cfg.noise_estimated**2))
         w = np.where(st == I, np.maximum(var, cfg.noise_inferred**2), w)
         cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
@@ -250,10 +252,10 @@ class SensorPipeline:
             rows = smooth.as_rows(live)
             lead = cfg.lead if self.edge else 0.0
             target = now - (self.offset or 0.0) + lead  # the instant on the sensor clock
-            pos, var, t_pose = self.tracker.pose(rows, target, now)
+            pos, step, t_pose = self.tracker.pose(rows, target, now)
             t_out = float(t_pose.max())
             if self.edge:
-                pos = self._fit(rows, pos, var, now)
+                pos = self._fit(rows, pos, step, now)
                 if cfg.max_speed > 0:
                     pos = self._limit(rows, pos, now)
             state = self.state[rows]

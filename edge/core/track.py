@@ -304,17 +304,22 @@ class Tracker:
 
     def pose(self, rows: Rows, target: float, now: float) -> tuple[Array, Array, Array]:
         """Positions (K,J,3) predicted to sensor time ``target`` (at most ``max_predict``
-        past each slot's newest frame), their variances (K,J) m², and the pose times (K,)."""
+        past each slot's newest frame), the step taken, e = g h (K,J) s (for ``variance``),
+        and the pose times (K,)."""
         cfg, bank = self.cfg, self.bank
         h = np.minimum(np.maximum(target - self.tf[rows], 0.0), cfg.max_predict)
         e = h[:, None] * self.gain_j[rows] if self.edge else h[:, None] * 1.0
         pos = bank.x[rows] + bank.v[rows] * e[..., None]  # x + g v h
-        # P_pp(h) = P_pp + 2h P_pv + h² P_vv + q h³/3
-        var = bank.pp[rows] + e * (2.0 * bank.pv[rows] + e * (bank.vv[rows] + self.q * e / 3.0))
         if self.edge and cfg.blend > 0:
             keep = np.exp(-np.maximum(now - self.blend_t[rows], 0.0) / cfg.blend)
             pos += self.blend_x[rows] * keep[:, None, None]
-        return pos, var, self.tf[rows] + h
+        return pos, e, self.tf[rows] + h
+
+    def variance(self, rows: Rows, e: Array) -> Array:
+        """The variances (K,J) m² of the positions ``pose`` gave for step ``e``:
+        P_pp(h) = P_pp + 2h P_pv + h² P_vv + q h³/3."""
+        bank = self.bank
+        return bank.pp[rows] + e * (2.0 * bank.pv[rows] + e * (bank.vv[rows] + self.q * e / 3.0))
 
     def sigma(self, rows: Rows) -> Array:
         """(K,J) the learned measurement σ of each joint's group, m."""
