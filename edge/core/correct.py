@@ -250,7 +250,7 @@ def body_axes_one(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_k
     floats: the same maths, a fraction of the calls."""
     ends = topo.frame_joints
     so, su, sl, sr = state[list(ends)].tolist()
-    if so != T or su != T or (sl != T and sr != T):
+    if so != T or su != T or T not in (sl, sr):
         return prev
     po, pu, pl, pr = xyz[list(ends)].tolist()
     y0, y1, y2 = pu[0] - po[0], pu[1] - po[1], pu[2] - po[2]

@@ -113,7 +113,7 @@ class Tracker:
                arrival: float, offset: float) -> npt.NDArray[np.int8]:
         """Filter the K bodies' measurements ``z`` (K,J,3) captured at ``t``; returns the
         states to show (a joint the gate refused is shown as estimated)."""
-        cfg, bank = self.cfg, self.bank
+        bank = self.bank
         r2, own, seen = self._noise(rows, state)
         new = self.fresh[rows]
         if np.count_nonzero(new):
@@ -319,7 +319,9 @@ class Tracker:
         """The variances (K,J) m² of the positions ``pose`` gave for step ``e``:
         P_pp(h) = P_pp + 2h P_pv + h² P_vv + q h³/3."""
         bank = self.bank
-        return bank.pp[rows] + e * (2.0 * bank.pv[rows] + e * (bank.vv[rows] + self.q * e / 3.0))
+        var: Array = bank.pp[rows] + e * (2.0 * bank.pv[rows]
+                                          + e * (bank.vv[rows] + self.q * e / 3.0))
+        return var
 
     def sigma(self, rows: Rows) -> Array:
         """(K,J) the learned measurement σ of each joint's group, m."""
