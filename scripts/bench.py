@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import subprocess
 import sys
 import tempfile
@@ -27,25 +28,43 @@ ROOT = Path(__file__).resolve().parents[1]
 BEFORE = "2464c1e"  # the per-body pipeline, before the per-sensor rewrite
 
 
-def load_before(tmp: Path) -> type[SensorPipeline] | None:
-    """``SensorPipeline`` as it was at ``BEFORE`` (its pipeline, correct and smooth modules in
-    a temporary package ``edge_before``), or None outside a git checkout."""
+CORE = ("pipeline", "correct", "smooth", "estimate", "fit", "paper", "track")
+
+
+def load_before(tmp: Path, commit: str = BEFORE) -> type[SensorPipeline] | None:
+    """``SensorPipeline`` as it was at ``commit`` (its core modules that existed then, in a
+    temporary package ``edge_before``; frame and topology stay today's), or None outside a git
+    checkout."""
     pkg = tmp / "edge_before"
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
-    for name in ("pipeline", "correct", "smooth"):
+    for name in CORE:
         try:
-            src = subprocess.run(["git", "-C", str(ROOT), "show", f"{BEFORE}:edge/core/{name}.py"],
+            src = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:edge/core/{name}.py"],
                                  check=True, capture_output=True, text=True).stdout
         except (OSError, subprocess.CalledProcessError):
-            return None
-        src = src.replace("from edge.core import correct, smooth",
-                          "from edge_before import correct, smooth")
+            if name == "pipeline":
+                return None
+            continue  # not there yet at that commit
+        src = re.sub(r"from edge\.core import ([\w, ]+)", _local, src)
+        for mod in CORE:
+            src = src.replace(f"from edge.core.{mod} import", f"from edge_before.{mod} import")
         (pkg / f"{name}.py").write_text(src)
     sys.path.insert(0, str(tmp))
     module = importlib.import_module("edge_before.pipeline")
     cls: type[SensorPipeline] = module.SensorPipeline
     return cls
+
+
+def _local(m: re.Match[str]) -> str:
+    """``from edge.core import a, b`` → the core modules from ``edge_before``, the rest as is."""
+    names = m.group(1).split(", ")
+    mine = [n for n in names if n in CORE]
+    rest = [n for n in names if n not in CORE]
+    lines = [f"from edge.core import {', '.join(rest)}"] if rest else []
+    if mine:
+        lines.append(f"from edge_before import {', '.join(mine)}")
+    return "\n".join(lines)
 
 
 def best(fn: Callable[[], object], n: int, repeats: int = 5) -> float:
@@ -111,15 +130,16 @@ def measure(impl: type[SensorPipeline], frames: list[frame.Frame], nb: int, n: i
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000, help="calls per measurement")
+    ap.add_argument("--before", default=BEFORE, help="the commit to compare with")
     args = ap.parse_args()
     topo = topology.get()
     recs = list(importers.laban(ROOT / "tests/data/Ges01_wavehand.csv"))
     frames = [frame.parse(r.payload) for r in recs]
     with tempfile.TemporaryDirectory() as tmp:
-        before = load_before(Path(tmp))
+        before = load_before(Path(tmp), args.before)
         impls: list[tuple[str, type[SensorPipeline]]] = [("after", SensorPipeline)]
         if before is not None:
-            impls.insert(0, (f"before ({BEFORE})", before))
+            impls.insert(0, (f"before ({args.before})", before))
         print(f"{'pipeline':>18} {'bodies':>6} {'parse':>9} {'push':>9} {'tick':>9} "
               f"{'serialize':>10}  (µs per frame)")
         cost: dict[tuple[str, int], float] = {}
@@ -129,7 +149,7 @@ def main() -> None:
         print("\npush + tick of a 6-body frame ÷ a 1-body frame: " + ", ".join(
             f"{label} {cost[label, 6] / cost[label, 1]:.2f}×" for label, _ in impls))
         if before is not None:
-            b = f"before ({BEFORE})"
+            b = f"before ({args.before})"
             print("after ÷ before, push + tick: " + ", ".join(
                 f"{nb} bodies {cost['after', nb] / cost[b, nb]:.2f}×" for nb in (1, 6)))
 
