@@ -127,7 +127,9 @@ class SensorPipeline:
             rows.append(self._slot(body.id, arrival, taken=rows, here=here))
             xyz.append(body.xyz)
             st.append(body.state)
-        if rows:
+        if len(rows) == 1:  # (1,J,3) views of the body's arrays: nothing below writes to them
+            self._measure(smooth.as_rows(rows), xyz[0][None], st[0][None], frame.t, arrival)
+        elif rows:
             self._measure(smooth.as_rows(rows), np.stack(xyz), np.stack(st),
                           frame.t, arrival)
         return None
