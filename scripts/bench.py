@@ -189,6 +189,7 @@ def whole_process(work: Path, seconds: float, repeats: int) -> dict[str, tuple[f
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=2000, help="calls per measurement")
+    ap.add_argument("--base", default=BASE, help="the commit to compare with (its whole core)")
     ap.add_argument("--seconds", type=float, default=60.0,
                     help="length of the 6-person recording for the whole-process run")
     ap.add_argument("--repeats", type=int, default=3, help="whole-process runs of each")
@@ -198,12 +199,12 @@ def main() -> None:
     topo = topology.get()
     with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
         then, now = side_by_side(
-            workloads(base_core(BASE, Path(tmp))),
+            workloads(base_core(args.base, Path(tmp))),
             workloads(types.SimpleNamespace(frame=frame, topology=topology, pipeline=pipeline)),
             args.n, args.repeats_per_frame)
         cols = ("parse", "push", "tick", "serialize")
         print(f"µs per frame, best of {args.repeats_per_frame} × {args.n} calls, interleaved: "
-              f"{BASE} → now (speed-up)", flush=True)
+              f"{args.base} → now (speed-up)", flush=True)
         print(f"{'bodies':>6} " + " ".join(f"{c:>22}" for c in cols))
         for nb in (1, 6):
             cells = [f"{a:7.1f} → {b:6.1f} ({a / b:4.1f}×)" for a, b in

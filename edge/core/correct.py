@@ -22,12 +22,14 @@ from functools import cache
 import numpy as np
 import numpy.typing as npt
 
+from edge.core import smooth
 from edge.core.frame import T
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
 
+ONE_BY_ONE = 8  # body_axes: up to this many bodies, body_axes_one each beats the batch
 SHORT = 0.25  # hold_lengths: a bone shorter than this part of its length has lost its direction
 
 _LIMB_GROUPS = ("arm", "hand", "leg", "foot")
@@ -40,13 +42,13 @@ def bone_vectors(xyz: Array, topo: Topology) -> Array:
 
 def lengths(bones: Array) -> Array:
     """(K,B,3) → (K,B) Euclidean lengths, m."""
-    out: Array = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    out: Array = np.sqrt(smooth.dot(bones, bones))
     return out
 
 
 def unit(v: Array, eps: float = 1e-9) -> Array:
     """Normalise the last axis; zero vectors stay zero."""
-    n = np.sqrt(np.einsum("...d,...d->...", v, v))[..., None]
+    n = np.sqrt(smooth.dot(v, v))[..., None]
     out: Array = v / np.maximum(n, eps)
     return out
 
@@ -150,8 +152,10 @@ def with_mirror(L: Array, n: Array, body_dir: Array, known: Mask, tb: Tables,
     """Fill bones never seen from their left/right twin (the body is symmetric to a per cent
     or two): its length once the twin has ``trust`` samples, and its direction in the body
     frame mirrored (body x flipped). Returns (L, has a length, body_dir, known) (K,B…)."""
-    m = tb.mirror
     own = n > 0
+    if np.count_nonzero(own) == own.size and np.count_nonzero(known) == known.size:
+        return L, own, body_dir, known  # nothing to lend
+    m = tb.mirror
     twin = (n[:, m] >= trust) & ~own
     L = np.where(twin, L[:, m], L)
     flip = body_dir[:, m] * np.array([-1.0, 1.0, 1.0])
@@ -172,7 +176,7 @@ def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, ra
     """
     W = first.shape[-1]
     early = n < W
-    if early.any():
+    if np.count_nonzero(early):
         add = use & early
         k, b = np.nonzero(add)
         first[k, b, n[k, b].astype(np.intp)] = length[k, b]
@@ -183,7 +187,7 @@ def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, ra
             L = L.copy()
             L[k, b] = srt[np.arange(len(k)), mid]
         use = use & ~early
-        if not use.any():
+        if not np.count_nonzero(use):
             return L, n
     lim = outlier * L
     pull = np.minimum(np.maximum(length - L, -lim), lim)
@@ -202,25 +206,33 @@ def body_axes(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known
     """
     if len(xyz) == 1:
         return body_axes_one(xyz[0], state[0], hip_dir[0], hip_known[0], prev, topo)
-    o, u, left, right = topo.frame_joints
-    y = xyz[:, u] - xyz[:, o]
-    y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-9)
-    d = np.stack([xyz[:, left] - xyz[:, o], xyz[:, right] - xyz[:, o]], axis=1)  # (K,2,3)
-    d = d - np.einsum("khd,kd->kh", d, y)[..., None] * y[:, None]  # part ⟂ y
-    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-    default = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # untaught: the hips along ±x
-    h = np.where(hip_known[..., None], hip_dir, default)
-    alpha = np.arctan2(h[..., 2], h[..., 0])
-    yd = _cross(np.broadcast_to(y[:, None], d.shape), d)
-    x_est = d * np.cos(alpha)[..., None] + yd * np.sin(alpha)[..., None]
-    tracked = state == T
-    w = tracked[:, [left, right]] & tracked[:, [o]]
-    x = np.einsum("kh,khd->kd", w.astype(np.float64), x_est)
-    nx = np.linalg.norm(x, axis=-1, keepdims=True)
-    x = x / np.maximum(nx, 1e-9)
-    rot = np.stack([x, y, _cross(x, y)], axis=-1)
-    ok = w.any(axis=1) & tracked[:, u] & tracked[:, o] & (nx[:, 0] > 0.5)
+    if len(xyz) <= ONE_BY_ONE:  # a few bodies: plain floats body by body cost less
+        return np.concatenate([body_axes_one(xyz[k], state[k], hip_dir[k], hip_known[k],
+                                             prev[k:k + 1], topo) for k in range(len(xyz))])
+    ends = list(topo.frame_joints)  # origin, up, left hip, right hip
+    P = xyz[:, ends]  # (K,4,3)
+    tracked = state[:, ends] == T  # (K,4)
+    y = P[:, 1] - P[:, 0]
+    y /= np.maximum(np.sqrt(smooth.dot(y, y)), 1e-9)[:, None]
+    d = P[:, 2:] - P[:, :1]  # (K,2,3) origin → each hip
+    d -= smooth.dot(d, y[:, None])[..., None] * y[:, None]  # part ⟂ y
+    d /= np.maximum(np.sqrt(smooth.dot(d, d)), 1e-9)[..., None]
+    h = np.where(hip_known[..., None], hip_dir, _UNTAUGHT)
+    alpha = np.arctan2(h[..., 2], h[..., 0])[..., None]
+    x_est = d * np.cos(alpha)
+    x_est += _cross(y[:, None], d) * np.sin(alpha)
+    w = tracked[:, 2:] & tracked[:, :1]  # (K,2) the hips that count
+    x = x_est[:, 0] * w[:, :1]
+    x += x_est[:, 1] * w[:, 1:]
+    nx = np.sqrt(smooth.dot(x, x))
+    x /= np.maximum(nx, 1e-9)[:, None]
+    rot = np.empty((len(xyz), 3, 3))
+    rot[..., 0], rot[..., 1], rot[..., 2] = x, y, _cross(x, y)
+    ok = (w[:, 0] | w[:, 1]) & tracked[:, 1] & tracked[:, 0] & (nx > 0.5)
     return np.where(ok[:, None, None], rot, prev)
+
+
+_UNTAUGHT = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])  # before a hip is learned: along ±x
 
 
 def _cross(a: Array, b: Array) -> Array:
@@ -236,21 +248,19 @@ def body_axes_one(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_k
                   prev: Array, topo: Topology) -> Array:
     """``body_axes`` for one body (``xyz (J,3)``, ``hip_dir (2,3)``, ``prev (1,3,3)``) in plain
     floats: the same maths, a fraction of the calls."""
-    o, u, left, right = topo.frame_joints
-    st = state.tolist()
-    if st[o] != T or st[u] != T or (st[left] != T and st[right] != T):
+    ends = topo.frame_joints
+    so, su, sl, sr = state[list(ends)].tolist()
+    if so != T or su != T or T not in (sl, sr):
         return prev
-    P = xyz.tolist()
-    po, pu = P[o], P[u]
+    po, pu, pl, pr = xyz[list(ends)].tolist()
     y0, y1, y2 = pu[0] - po[0], pu[1] - po[1], pu[2] - po[2]
     s = 1.0 / max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), 1e-9)
     y0, y1, y2 = y0 * s, y1 * s, y2 * s
     hd, hk = hip_dir.tolist(), hip_known.tolist()
     x0 = x1 = x2 = 0.0
-    for side, j, sign in ((0, left, -1.0), (1, right, 1.0)):
-        if st[j] != T:
+    for side, p, seen, sign in ((0, pl, sl == T, -1.0), (1, pr, sr == T, 1.0)):
+        if not seen:
             continue
-        p = P[j]
         d0, d1, d2 = p[0] - po[0], p[1] - po[1], p[2] - po[2]
         k = d0 * y0 + d1 * y1 + d2 * y2
         d0, d1, d2 = d0 - k * y0, d1 - k * y1, d2 - k * y2  # the part ⟂ y
@@ -287,11 +297,11 @@ def swing(a: Array, b: Array, v: Array) -> Array:
     the rotation is undefined: |s (a+b)| ≤ 2 |v|.
     """
     ab = a + b
-    c = np.einsum("kbd,kbd->kb", a, b)
+    c = smooth.dot(a, b)
     c += 1.0
-    s = np.einsum("kbd,kbd->kb", ab, v)
+    s = smooth.dot(ab, v)
     s /= np.maximum(c, 1e-9)
-    av = np.einsum("kbd,kbd->kb", a, v)
+    av = smooth.dot(a, v)
     av *= 2.0
     out: Array = v - s[..., None] * ab
     out += av[..., None] * b
@@ -328,13 +338,13 @@ def hold_lengths(pos: Array, lo: Array, hi: Array, tb: Tables, prev: Array | Non
     shown last, when given.
     """
     bones = pos[:, tb.child_sel] - np.take(pos, tb.parent, axis=1)
-    ln = np.sqrt(np.einsum("kbd,kbd->kb", bones, bones))
+    ln = np.sqrt(smooth.dot(bones, bones))
     if prev is not None:
         short = ln < SHORT * lo
         if short.any():
             old = prev[:, tb.child_sel] - np.take(prev, tb.parent, axis=1)
             bones = np.where(short[..., None], old, bones)
-            ln = np.where(short, np.sqrt(np.einsum("kbd,kbd->kb", old, old)), ln)
+            ln = np.where(short, np.sqrt(smooth.dot(old, old)), ln)
     scale = np.minimum(np.maximum(ln, lo), hi)
     scale /= np.maximum(ln, 1e-12)
     bones *= scale[..., None]
@@ -364,7 +374,7 @@ def paper_positions(xyz: Array, tracked: Mask, mean: Array, has: Mask, filled: M
         c, p = topo.bone_child[level], topo.bone_parent[level]
         P = X[:, p]
         d = xyz[:, c] - P
-        ln = np.sqrt(np.einsum("kbd,kbd->kb", d, d))
+        ln = np.sqrt(smooth.dot(d, d))
         m = mean[:, level]
         f = tracked[:, c] & has[:, level] & filled[:, level] & (np.abs(ln - m) > tolerance * m)
         fitted = P + d * (m / np.maximum(ln, 1e-9))[..., None]

@@ -16,13 +16,13 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import correct
+from edge.core import correct, smooth
 from edge.core.frame import E, F, N, T
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
-Rows = npt.NDArray[np.intp]
+Rows = smooth.Rows
 
 TRUST = 3.0  # a twin lends its length once it has this many samples
 MIN_BONE = 0.01  # m: a shorter measured bone is two joints bunched up, not a sample
@@ -70,6 +70,8 @@ class Proportions:
         from edge.core.fit import LOOSE
 
         L, n = self.length[rows], self.seen[rows]
+        if n.min() > 0:  # every bone has its own length
+            return L, np.where(L > 0, self.cfg.bone_tolerance * L, LOOSE)
         m = self.tb.mirror
         twin = (n[:, m] >= TRUST) & (n <= 0)
         L = np.where(twin, L[:, m], L)
@@ -84,13 +86,12 @@ class Proportions:
         child = tb.child_sel
         bones = correct.bone_vectors(xyz, topo)
         length = correct.lengths(bones)
-        tracked = st == T
-        both = tracked[:, child] & np.take(tracked, tb.parent, axis=1)
+        sc, sp = st[:, child], np.take(st, tb.parent, axis=1)  # the states at both ends
+        both = (sc == T) & (sp == T)
         # 1. bone lengths, learned where both ends are seen (tracked or inferred, not bunched)
-        seen = st > N
-        use = seen[:, child] & np.take(seen, tb.parent, axis=1)
+        use = (sc > N) & (sp > N)
         use &= (length > MIN_BONE) & (length < self.max_bone)
-        L0, n0 = self.length[rows], self.seen[rows]
+        L0, n0 = self.length[rows], self.seen[rows].copy()  # n0: before this frame
         first = self.first[rows]
         L, n = correct.learn_lengths(L0, n0, first, length, use, self.alpha, OUTLIER)
         self.length[rows], self.seen[rows], self.first[rows] = L, n, first
@@ -101,8 +102,12 @@ class Proportions:
         u_now = np.matmul(bones, rot)
         u_now /= np.maximum(length, 1e-9)[..., None]
         body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
-        k, b = np.nonzero(both)
-        self.snap[rows[k], b] = u_now[k]  # every bone's direction as this one is seen
+        # every bone's direction as this one is seen: snap[r, b] = u_now[k] where both[k, b]
+        if isinstance(rows, slice):
+            np.copyto(self.snap[rows], u_now[:, None], where=both[:, :, None, None])
+        else:
+            k, b = np.nonzero(both)
+            self.snap[rows[k], b] = u_now[k]
         known = self.known[rows] | both
         self.body_dir[rows], self.known[rows] = body_dir, known
         # 3. states: fitted (F) where a tracked bone's measured length is off by more than the
@@ -111,8 +116,8 @@ class Proportions:
         sub = out[:, child]
         sub[both & (n0 > 0) & (np.abs(length - L) > cfg.tolerance * L)] = F
         Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
-        hid = (st[:, child] == N) & known_h & has
-        if hid.any():
+        hid = (sc == N) & known_h & has
+        if np.count_nonzero(hid):
             xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
             sub[hid] = E
         out[:, child] = sub
@@ -132,7 +137,7 @@ class Proportions:
         # the anchor bone must be a limb bone (not the root), seen before, its parent end seen
         ok = tb.leads[ab] & hid & known[k, ab] & ~hidden[k, tb.parent[ab]]
         u = body_dir
-        if ok.any():
+        if np.count_nonzero(ok):
             then = self.snap[rows][k, tb.bones, ab]  # the anchor bone when this one was seen
             u = np.where(ok[..., None], correct.swing(then, u_now[k, ab], u), u)
         est = np.matmul(u, np.swapaxes(rot, -1, -2))  # d = R u

@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import correct, estimate, fit, paper, track
+from edge.core import correct, estimate, fit, paper, smooth, track
 from edge.core.frame import MAX_BODIES, Body, F, Frame, I, N, T
 from edge.core.topology import Topology
 
@@ -127,8 +127,10 @@ class SensorPipeline:
             rows.append(self._slot(body.id, arrival, taken=rows, here=here))
             xyz.append(body.xyz)
             st.append(body.state)
-        if rows:
-            self._measure(np.array(rows, dtype=np.intp), np.stack(xyz), np.stack(st),
+        if len(rows) == 1:  # (1,J,3) views of the body's arrays: nothing below writes to them
+            self._measure(smooth.as_rows(rows), xyz[0][None], st[0][None], frame.t, arrival)
+        elif rows:
+            self._measure(smooth.as_rows(rows), np.stack(xyz), np.stack(st),
                           frame.t, arrival)
         return None
 
@@ -157,18 +159,20 @@ class SensorPipeline:
             if announce:
                 self.pending_lost.append(body_id)
 
-    def _measure(self, rows: npt.NDArray[np.intp], xyz: Array, st: npt.NDArray[np.int8],
+    def _measure(self, rows: smooth.Rows, xyz: Array, st: npt.NDArray[np.int8],
                  t: float, arrival: float) -> None:
         """The K bodies of one frame: correct, then filter, all at once."""
-        bad = np.logical_or(~np.isfinite(xyz).all(axis=-1), (np.abs(xyz) > FAR).any(axis=-1))
-        if bad.any():  # not a measurement: not tracked, at the origin
-            xyz = np.where(bad[..., None], 0.0, xyz)
+        if not np.abs(xyz).max() <= FAR:  # (NaN fails this too) some are not measurements:
+            bad = np.logical_or(~np.isfinite(xyz).all(axis=-1), (np.abs(xyz) > FAR).any(axis=-1))
+            xyz = np.where(bad[..., None], 0.0, xyz)  # not tracked, at the origin
             st = np.where(bad, N, st).astype(np.int8)
         stage = self.proportions if self.edge else self.paper
         z, out = stage.correct(rows, xyz, st)
         out = self.tracker.update(rows, z, out, t, arrival, self.offset or 0.0)
-        broken = ~np.isfinite(self.tracker.bank.x[rows]).all(axis=(1, 2))
-        if broken.any():  # never poisoned: start those filters again from the next frame
+        x = self.tracker.bank.x[rows]
+        if not np.isfinite(x.sum()):  # never poisoned: start those filters again from the
+            broken = ~np.isfinite(x).all(axis=(1, 2))  # next frame
+            rows = smooth.index(rows)
             self.tracker.fresh[rows[broken]] = True
             self.tracker.bank.x[rows[broken]] = 0.0
             self.tracker.bank.v[rows[broken]] = 0.0
@@ -176,34 +180,46 @@ class SensorPipeline:
         self.arrived[rows] = arrival
 
     # -- output --------------------------------------------------------------------------
-    def _fit(self, rows: npt.NDArray[np.intp], pos: Array, var: Array, now: float) -> Array:
-        """Hold the bones at their learned lengths, moving each joint by its uncertainty."""
+    def _fit(self, rows: smooth.Rows, pos: Array, step: Array, now: float) -> Array:
+        """Hold the bones at their learned lengths, moving each joint by its uncertainty
+        (``step``: the prediction step of ``pos``, for its variance)."""
         cfg = self.cfg
         st = self.state[rows]
         tracked = (st == T) | (st == F)  # T or F: the sensor saw it
-        if cfg.bone_fit <= 0.0 and tracked.all():
+        if cfg.bone_fit <= 0.0 and np.count_nonzero(tracked) == tracked.size:
             left = self.fit_x[rows]
             if np.abs(left).max() < 1e-4:  # nothing the fit may move, nothing left to settle
-                if left.any():
+                if np.count_nonzero(left):
                     self.fit_x[rows] = 0.0
                 return pos
+        var = self.tracker.variance(rows, step)
         w = np.where(tracked, var, np.maximum(var, cfg.noise_estimated**2))
         w = np.where(st == I, np.maximum(var, cfg.noise_inferred**2), w)
         cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
         L, sigma = self.proportions.held(rows)
-        delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+        # a body whose every joint is tracked, with bone_fit 0, has cap 0 everywhere: its
+        # correction is exactly zero, so only the others go through the fit
+        need = (np.count_nonzero(tracked, axis=1) < tracked.shape[1]) | (cfg.bone_fit > 0.0)
+        if np.count_nonzero(need) == len(need):
+            delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+        else:
+            delta = np.zeros_like(pos)
+            if np.count_nonzero(need):
+                k = np.flatnonzero(need)
+                delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables,
+                                           cap[k]) - pos[k]
         # the correction of a joint the sensor did not track moves with the states around it
         # (a neighbour tracked, then inferred, takes its share, then not): it follows the fit
         # with time constant FIT_TAU instead of jumping
         age = now - self.fit_t[rows]
         keep = np.where(np.isfinite(age), np.exp(-np.maximum(age, 0.0) / FIT_TAU), 0.0)
-        smooth = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
-        self.fit_x[rows] = smooth
+        follow = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
+        self.fit_x[rows] = follow
         self.fit_t[rows] = now
         # a tracked joint (moved only when bone_fit allows) takes its correction at once
-        return pos + np.where(tracked[..., None], delta, smooth)
+        return pos + np.where(tracked[..., None], delta, follow)
 
-    def _limit(self, rows: npt.NDArray[np.intp], pos: Array, now: float) -> Array:
+    def _limit(self, rows: smooth.Rows, pos: Array, now: float) -> Array:
         """Show no joint moving faster than ``max_speed``: a larger step since the last tick
         (a filter taking up a relocated joint, a glitch let through) is spread over frames,
         X = X′ + (X − X′) min(1, v_max Δt / |X − X′|)."""
@@ -211,11 +227,12 @@ class SensorPipeline:
         dt = now - self.shown_t[rows]
         step = pos - last
         # (K,) reach this tick; a body shown for the first time is not limited
-        reach = np.where(np.isfinite(dt), np.minimum(np.maximum(dt, 0.0), 0.1), np.inf)
-        reach *= self.cfg.max_speed
-        d = np.sqrt(np.einsum("kjd,kjd->kj", step, step))
+        vmax = self.cfg.max_speed
+        reach = np.array([min(max(d, 0.0), 0.1) * vmax if math.isfinite(d) else math.inf
+                          for d in dt.tolist()])
+        d = np.sqrt(smooth.dot(step, step))
         over = d > reach[:, None]
-        if over.any():
+        if np.count_nonzero(over):
             scale = np.where(over, reach[:, None] / np.maximum(d, 1e-12), 1.0)
             pos = last + step * scale[..., None]
         self.shown[rows] = pos
@@ -234,13 +251,13 @@ class SensorPipeline:
         bodies: list[Body] = []
         t_out = self.last_t or 0.0
         if live:
-            rows = np.array(live, dtype=np.intp)
+            rows = smooth.as_rows(live)
             lead = cfg.lead if self.edge else 0.0
             target = now - (self.offset or 0.0) + lead  # the instant on the sensor clock
-            pos, var, t_pose = self.tracker.pose(rows, target, now)
+            pos, step, t_pose = self.tracker.pose(rows, target, now)
             t_out = float(t_pose.max())
             if self.edge:
-                pos = self._fit(rows, pos, var, now)
+                pos = self._fit(rows, pos, step, now)
                 if cfg.max_speed > 0:
                     pos = self._limit(rows, pos, now)
             state = self.state[rows]
