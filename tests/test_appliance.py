@@ -11,9 +11,11 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import paho.mqtt.client as paho
 import pytest
 from conftest import BACKENDS, PahoClient, free_port
 
@@ -50,6 +52,26 @@ def _start(tmp_path: Path, backend: str, *extra: str) -> tuple[subprocess.Popen[
     return proc, port, env, log
 
 
+def _pump(sensor_client: paho.Client, reader: PahoClient,
+          seen: Callable[[paho.MQTTMessage], bool], seconds: float = 20.0) -> None:
+    """Publish the stand-in's two bodies at 30 Hz as sensor k1 and hand every message the reader
+    gets meanwhile to ``seen``, until it returns True or ``seconds`` pass."""
+    stand_in = standin.StandIn(2)
+    deadline = time.monotonic() + seconds
+    k = 0
+    while time.monotonic() < deadline:
+        sensor_client.publish("skeleton/raw/k1", frame.serialize(stand_in.frame_at(k / 30)))
+        k += 1
+        end = time.monotonic() + 1 / 30
+        while (left := end - time.monotonic()) > 0:
+            try:
+                msg = reader.expect(left)
+            except queue.Empty:
+                break
+            if seen(msg):
+                return
+
+
 def _corrected_flow(port: int, log: Path) -> None:
     """A sensor account's raw frames come back corrected to an anonymous reader."""
     reader = PahoClient("127.0.0.1", port)
@@ -60,25 +82,18 @@ def _corrected_flow(port: int, log: Path) -> None:
     try:
         reader.subscribe("skeleton/corrected/k1")
         reader.subscribe("edge/status")
-        stand_in = standin.StandIn(2)
         got: list[frame.Frame] = []
-        online = False
-        deadline = time.monotonic() + 20
-        k = 0
-        while (len(got) < 30 or not online) and time.monotonic() < deadline:
-            sensor_client.publish("skeleton/raw/k1", frame.serialize(stand_in.frame_at(k / 30)))
-            k += 1
-            end = time.monotonic() + 1 / 30
-            while (left := end - time.monotonic()) > 0:
-                try:
-                    msg = reader.expect(left)
-                except queue.Empty:
-                    break
-                if msg.topic == "edge/status":
-                    online = online or json.loads(msg.payload).get("online") is True
-                else:
-                    got.append(frame.parse(msg.payload))
-        assert len(got) >= 30 and online, log.read_text()[-3000:]
+        online = [False]
+
+        def seen(msg: paho.MQTTMessage) -> bool:
+            if msg.topic == "edge/status":
+                online[0] = online[0] or json.loads(msg.payload).get("online") is True
+            else:
+                got.append(frame.parse(msg.payload))
+            return len(got) >= 30 and online[0]
+
+        _pump(sensor_client, reader, seen)
+        assert len(got) >= 30 and online[0], log.read_text()[-3000:]
         assert all(len(f.bodies) == 2 for f in got[-10:])
     finally:
         reader.close()
@@ -99,25 +114,18 @@ def _rig_flow(port: int, log: Path) -> None:
     try:
         reader.subscribe("skeleton/corrected/k1")
         reader.subscribe("skeleton/rig/#")
-        stand_in = standin.StandIn(2)
         corrected: dict[int, frame.Frame] = {}
         rigs: list[rig.RigFrame] = []
-        deadline = time.monotonic() + 20
-        k = 0
-        while len(rigs) < 30 and time.monotonic() < deadline:
-            sensor_client.publish("skeleton/raw/k1", frame.serialize(stand_in.frame_at(k / 30)))
-            k += 1
-            end = time.monotonic() + 1 / 30
-            while (left := end - time.monotonic()) > 0:
-                try:
-                    msg = reader.expect(left)
-                except queue.Empty:
-                    break
-                if msg.topic == "skeleton/rig/k1":
-                    rigs.append(rigframe.parse(msg.payload))
-                else:
-                    fr = frame.parse(msg.payload)
-                    corrected[fr.seq] = fr
+
+        def seen(msg: paho.MQTTMessage) -> bool:
+            if msg.topic == "skeleton/rig/k1":
+                rigs.append(rigframe.parse(msg.payload))
+            else:
+                fr = frame.parse(msg.payload)
+                corrected[fr.seq] = fr
+            return len(rigs) >= 30
+
+        _pump(sensor_client, reader, seen)
         assert len(rigs) >= 30, log.read_text()[-3000:]
         checked = 0
         for rf in rigs:

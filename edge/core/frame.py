@@ -69,7 +69,8 @@ class Frame:
         return self.extra.get("topo", "kinect_v2")
 
 
-def _number(text: str, lineno: int, what: str) -> float:
+def number(text: str, lineno: int, what: str) -> float:
+    """A finite float from ``text``, else FrameError naming the line and the field."""
     try:
         value = float(text)
     except ValueError:
@@ -98,7 +99,7 @@ def _header(line: str) -> tuple[int, float, dict[str, str]]:
         seq = int(keys.pop("seq"))
     except ValueError:
         raise FrameError("line 1: seq is not an integer", "bad_number") from None
-    t = _number(keys.pop("t"), 1, "t")
+    t = number(keys.pop("t"), 1, "t")
     return seq, t, keys
 
 
@@ -293,9 +294,9 @@ def _parse_lines(text: str, max_bodies: int) -> Frame:
         if code is None:
             raise FrameError(f"line {lineno}: unknown state {words[4]!r}", "bad_state")
         row = xyz[j]
-        row[0] = _number(words[1], lineno, "x")
-        row[1] = _number(words[2], lineno, "y")
-        row[2] = _number(words[3], lineno, "z")
+        row[0] = number(words[1], lineno, "x")
+        row[1] = number(words[2], lineno, "y")
+        row[2] = number(words[3], lineno, "z")
         state[j] = code
     if xyz is not None and state is not None:
         bodies.append(Body(body_id, xyz, state))

@@ -16,7 +16,6 @@ carry the head's offset in the parent's frame (m); the Hips' offset is the hips'
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Iterator
 from functools import cache
 
@@ -31,16 +30,6 @@ MAGIC = "RIG/1"
 NORM_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted; the parser renormalises
 
 _INDEX = {n: i for i, n in enumerate(rig.NAMES)}
-
-
-def _num(text: str, lineno: int, what: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise FrameError(f"line {lineno}: bad number {text!r} for {what}", "bad_number") from None
-    if not math.isfinite(value):
-        raise FrameError(f"line {lineno}: {what} is {text}, not finite", "not_finite")
-    return value
 
 
 def _header(line: str) -> tuple[int, float, dict[str, str]]:
@@ -60,7 +49,7 @@ def _header(line: str) -> tuple[int, float, dict[str, str]]:
         seq = int(keys.pop("seq"))
     except ValueError:
         raise FrameError("line 1: seq is not an integer", "bad_number") from None
-    return seq, _num(keys.pop("t"), 1, "t"), keys
+    return seq, frame.number(keys.pop("t"), 1, "t"), keys
 
 
 class _Block:
@@ -84,13 +73,13 @@ class _Block:
         want = 10 if tab.offset[b] else 7
         if len(words) != want:
             raise FrameError(f"line {lineno}: {words[0]} needs {want - 1} values", "syntax")
-        q = np.array([_num(w, lineno, words[0]) for w in words[1:5]])
+        q = np.array([frame.number(w, lineno, words[0]) for w in words[1:5]])
         norm = float(np.linalg.norm(q))
         if abs(norm - 1.0) > NORM_TOLERANCE:
             raise FrameError(f"line {lineno}: {words[0]} quaternion norm {norm:.4f}, not 1",
                              "bad_number")
         self.rot[b] = q / norm
-        self.length[b] = _num(words[5], lineno, "length")
+        self.length[b] = frame.number(words[5], lineno, "length")
         if self.length[b] < 0:
             raise FrameError(f"line {lineno}: negative length", "bad_number")
         code = frame.STATE_OF.get(words[6])
@@ -98,7 +87,7 @@ class _Block:
             raise FrameError(f"line {lineno}: unknown state {words[6]!r}", "bad_state")
         self.state[b] = code
         if want == 10:
-            self.offset[b] = [_num(w, lineno, "offset") for w in words[7:10]]
+            self.offset[b] = [frame.number(w, lineno, "offset") for w in words[7:10]]
         self.seen.add(b)
 
     def body(self, lineno: int) -> rig.RigBody:
