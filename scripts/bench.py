@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import os
 import random
@@ -72,23 +71,6 @@ class JointFilter:
         K = self.P @ self.H.T @ np.linalg.inv(S)
         self.x = self.x + K @ (z - self.H @ self.x)
         self.P = (np.eye(6) - K @ self.H) @ self.P
-
-
-def base_core(base: str, into: Path) -> types.SimpleNamespace:
-    """BASE's ``edge.core`` as the package ``edge_base.core`` (imports rewritten), loaded."""
-    tar = subprocess.run(["git", "archive", base, "edge/core"], cwd=ROOT, capture_output=True,
-                         check=True).stdout
-    with tarfile.open(fileobj=BytesIO(tar)) as t:
-        t.extractall(into, filter="data")
-    pkg = into / "edge_base"
-    (into / "edge").rename(pkg)
-    (pkg / "__init__.py").write_text("")
-    for f in pkg.rglob("*.py"):
-        f.write_text(f.read_text().replace("edge.core", "edge_base.core"))
-    sys.path.insert(0, str(into))
-    mods = {m: importlib.import_module(f"edge_base.core.{m}")
-            for m in ("frame", "topology", "pipeline")}
-    return types.SimpleNamespace(**mods)
 
 
 def workloads(core: types.SimpleNamespace) -> dict[int, tuple[Callable[[], object], ...]]:
@@ -199,7 +181,7 @@ def main() -> None:
     topo = topology.get()
     with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
         then, now = side_by_side(
-            workloads(base_core(args.base, Path(tmp))),
+            workloads(bench_rig.base_core(args.base, Path(tmp), ("frame", "topology", "pipeline"))),
             workloads(types.SimpleNamespace(frame=frame, topology=topology, pipeline=pipeline)),
             args.n, args.repeats_per_frame)
         cols = ("parse", "push", "tick", "serialize")

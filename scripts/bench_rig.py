@@ -2,7 +2,7 @@
 BASE (the ``rig`` branch as it was first finished), side by side in one run, 1 and 6 bodies.
 
 BASE's ``edge/core`` is loaded from git (``git archive BASE edge/core``) as the package
-``edge_base.core``, so both run in the same process on the same frames. Each cost is the best
+``edge_at_<commit>.core``, so both run in the same process on the same frames. Each cost is the best
 of 5 runs; the ratio's range is over those runs, paired.
 """
 
@@ -38,20 +38,24 @@ def runs(fn: Callable[[], object], n: int, repeats: int = 5) -> list[float]:
     return out
 
 
-def base_core(base: str, into: Path) -> types.SimpleNamespace:
-    """BASE's ``edge.core`` as ``edge_base.core`` (imports rewritten), its rig modules loaded."""
+def base_core(base: str, into: Path, modules: tuple[str, ...] = ("rig", "rigframe")
+              ) -> types.SimpleNamespace:
+    """``base``'s ``edge.core`` as the package ``edge_at_<base>.core`` (imports rewritten),
+    ``modules`` loaded; scripts/bench.py loads its frame, topology and pipeline the same way.
+    One package name per commit, so two commits' cores can be loaded in one process."""
+    name = "edge_at_" + "".join(c if c.isalnum() else "_" for c in base)
     tar = subprocess.run(["git", "archive", base, "edge/core"], cwd=ROOT, capture_output=True,
                          check=True).stdout
     with tarfile.open(fileobj=BytesIO(tar)) as t:
         t.extractall(into, filter="data")
-    pkg = into / "edge_base"
+    pkg = into / name
     (into / "edge").rename(pkg)
     (pkg / "__init__.py").write_text("")
     for f in pkg.rglob("*.py"):
-        f.write_text(f.read_text().replace("edge.core", "edge_base.core"))
+        f.write_text(f.read_text().replace("edge.core", f"{name}.core"))
     sys.path.insert(0, str(into))
-    return types.SimpleNamespace(**{m: importlib.import_module(f"edge_base.core.{m}")
-                                    for m in ("rig", "rigframe")})
+    return types.SimpleNamespace(**{m: importlib.import_module(f"{name}.core.{m}")
+                                    for m in modules})
 
 
 def corrected(nb: int) -> frame.Frame:

@@ -80,11 +80,13 @@ def number(text: str, lineno: int, what: str) -> float:
     return value
 
 
-def _header(line: str) -> tuple[int, float, dict[str, str]]:
+def header(line: str, magic: str = MAGIC) -> tuple[int, float, dict[str, str]]:
+    """``<magic> seq=<int> t=<s>[ key=value …]`` → (seq, t, the other keys), else FrameError
+    naming what is wrong (SKEL/1 here, RIG/1 in ``rigframe``)."""
     words = line.split()
-    if not words or words[0] != MAGIC:
+    if not words or words[0] != magic:
         shown = line[:40]
-        raise FrameError(f"line 1: missing header, expected {MAGIC!r}, got {shown!r}", "header")
+        raise FrameError(f"line 1: missing header, expected {magic!r}, got {shown!r}", "header")
     keys: dict[str, str] = {}
     for word in words[1:]:
         key, sep, value = word.partition("=")
@@ -173,7 +175,7 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
     head, _, before = chunks[0].partition("\n")
     if before.strip():
         raise _UnplainError
-    seq, t, extra = _header(head)  # the reference parser fails the same way on line 1
+    seq, t, extra = header(head)  # the reference parser fails the same way on line 1
     topo = topology.get_checked(extra.get("topo", "kinect_v2"))
     if len(chunks) - 1 > max_bodies:
         raise _UnplainError
@@ -248,7 +250,7 @@ def _parse_lines(text: str, max_bodies: int) -> Frame:
     lines = text.splitlines()
     if not lines:
         raise FrameError("line 1: empty message", "header")
-    seq, t, extra = _header(lines[0])
+    seq, t, extra = header(lines[0])
     topo = topology.get_checked(extra.get("topo", "kinect_v2"))
     index = topo.index
     bodies: list[Body] = []

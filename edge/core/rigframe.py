@@ -32,26 +32,6 @@ NORM_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted; the parser renormalises
 _INDEX = {n: i for i, n in enumerate(rig.NAMES)}
 
 
-def _header(line: str) -> tuple[int, float, dict[str, str]]:
-    words = line.split()
-    if not words or words[0] != MAGIC:
-        raise FrameError(f"line 1: missing header, expected {MAGIC!r}, got {line[:40]!r}",
-                         "header")
-    keys: dict[str, str] = {}
-    for word in words[1:]:
-        key, sep, value = word.partition("=")
-        if not sep or not key or key in keys:
-            raise FrameError(f"line 1: bad or repeated header item {word!r}", "header")
-        keys[key] = value
-    if "seq" not in keys or "t" not in keys:
-        raise FrameError("line 1: header needs seq=<int> and t=<seconds>", "header")
-    try:
-        seq = int(keys.pop("seq"))
-    except ValueError:
-        raise FrameError("line 1: seq is not an integer", "bad_number") from None
-    return seq, frame.number(keys.pop("t"), 1, "t"), keys
-
-
 class _Block:
     """One tracked body being parsed."""
 
@@ -113,7 +93,7 @@ def parse(payload: bytes | bytearray | str, *, max_bodies: int = frame.MAX_BODIE
     lines = text.splitlines()
     if not lines:
         raise FrameError("line 1: empty message", "header")
-    seq, t, extra = _header(lines[0])
+    seq, t, extra = frame.header(lines[0], MAGIC)
     tab = rig.table()
     bodies: list[rig.RigBody] = []
     ids: set[str] = set()
