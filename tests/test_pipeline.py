@@ -217,3 +217,30 @@ def test_never_poisoned_by_what_it_is_given() -> None:
     raw = last.bodies[0].xyz
     assert raw is not None
     assert np.abs(out.bodies[0].xyz - raw).max() < 0.1  # restarted at the new frame
+
+
+def test_a_body_the_sensor_moves_as_a_whole_is_shown_where_it_says() -> None:
+    """Two people merging make a Kinect put one id on the other person and back, a metre
+    away, several times a second (NTU S017…A055). edge shows each place as the sensor gives
+    it, at once, instead of dragging the body between them at the speed limit or carrying it
+    past on a velocity learned from the jump; one joint that jumps does not do this."""
+    items = laban_frames()[:60]
+    pipe = SensorPipeline(config.Pipeline(), TOPO)
+    shift = np.array([0.8, 0.0, 0.3])
+    for k, (fr, arrival) in enumerate(items):
+        b = fr.bodies[0]
+        assert b.xyz is not None and b.state is not None
+        xyz = b.xyz + shift if k in (40, 42, 43) else b.xyz.copy()
+        if k == 30:
+            xyz[7] += shift  # one hand glitches: the body is not started again
+        pipe.push(frame.Frame(fr.seq, fr.t, (frame.Body("0", xyz, b.state),)), arrival)
+        out = pipe.tick(arrival + 0.004)
+        assert out is not None and out.bodies[0].xyz is not None
+        shown = out.bodies[0].xyz
+        off = np.linalg.norm(shown - xyz, axis=-1)
+        if k == 30:
+            others = np.delete(off, 7)
+            assert np.median(others) < 0.03, np.median(others)  # the rest kept their track
+            assert off[7] > 0.3  # the glitching hand was not taken at its word
+        if k >= 40:  # each whole-body move, there and back, is shown in the next tick
+            assert np.median(off) < 0.03, (k, np.median(off))

@@ -169,6 +169,11 @@ class SensorPipeline:
         stage = self.proportions if self.edge else self.paper
         z, out = stage.correct(rows, xyz, st)
         out = self.tracker.update(rows, z, out, t, arrival, self.offset or 0.0)
+        if len(self.tracker.restarted):  # a body that changed place as a whole is shown
+            r = self.tracker.restarted  # there at once, not slowed by the speed limit
+            self.shown_t[r] = -np.inf
+            self.fit_t[r] = -np.inf
+            self.tracker.restarted = self.tracker.restarted[:0]
         x = self.tracker.bank.x[rows]
         if not np.isfinite(x.sum()):  # never poisoned: start those filters again from the
             broken = ~np.isfinite(x).all(axis=(1, 2))  # next frame

@@ -33,6 +33,9 @@ FULL_CV = True  # the filter predicts at full velocity; the gain applies to the 
 GAIN_MIN = 0.0  # the prediction gain stays within [GAIN_MIN, 1]
 GAIN0 = 0.5  # the prediction gain before anything is learned
 NOISE_MIN, NOISE_MAX = 0.001, 0.05  # m: the learned σ of a tracked joint stays within
+JUMP = 0.35  # m: most of a body's seen joints this far off their prediction (at least
+JUMP_MIN = 4  # this many of them): the sensor put the body somewhere else as a whole
+JUMP_VEL = 0.01  # m²/s²: the velocity variance a body starts again with (0.1 m/s σ)
 
 
 class Tracker:
@@ -46,6 +49,7 @@ class Tracker:
         self.bank = smooth.KalmanBank(slots, J)
         self.tf = np.zeros(slots)  # time of each slot's newest measurement (sensor clock)
         self.fresh = np.ones(slots, dtype=bool)  # started by the next measurement
+        self.restarted = np.zeros(0, dtype=np.intp)  # slots started again, for the caller
         self.r2g = np.zeros((slots, len(GROUPS)))  # learned tracked-joint noise, m² per axis
         self.wg = np.zeros((slots, len(GROUPS)))  # learned wander of the readings, m²/s per axis
         self.blend_x = np.zeros((slots, J, 3))
@@ -115,6 +119,8 @@ class Tracker:
         states to show (a joint the gate refused is shown as estimated)."""
         bank = self.bank
         r2, own, seen = self._noise(rows, state)
+        if self.edge and JUMP > 0:
+            self._jumped(rows, z, state, r2, t)
         new = self.fresh[rows]
         if np.count_nonzero(new):
             new = new.copy()  # a body just appeared, or the clock jumped
@@ -149,6 +155,33 @@ class Tracker:
         out = state.copy()
         out[old] = part
         return out
+
+    def _jumped(self, rows: Rows, z: Array, state: npt.NDArray[np.int8], r2: Array,
+                t: float) -> None:
+        """Start again, from this frame, the bodies the sensor has put somewhere else as a
+        whole: most of their seen joints (T or F, at least ``JUMP_MIN``) are more than ``JUMP``
+        off where their filters predicted them. A Kinect does this when two people merge or it
+        hands an id to someone else, sometimes several times a second: a soft gate and a
+        speed limit made for one glitching joint would then show the body dragged between the
+        places, and a velocity learned from the jump would carry it past both. The restarted
+        filter takes the frame at its word (its own noise, velocity σ 0.1 m/s), and the
+        pipeline shows it there at once (``restarted``)."""
+        seen = (state == T) | (state == F)
+        n = np.count_nonzero(seen, axis=1)
+        cand = (n >= JUMP_MIN) & ~self.fresh[rows]
+        if not np.count_nonzero(cand):
+            return
+        bank = self.bank
+        dt = np.minimum(np.maximum(t - self.tf[rows], 0.0), 1.0)[:, None, None]
+        off = z - (bank.x[rows] + bank.v[rows] * dt)
+        far = np.count_nonzero(seen & (smooth.dot(off, off) > JUMP**2), axis=1)
+        jump = cand & (2 * far > n)
+        if np.count_nonzero(jump):
+            r = smooth.index(rows)[jump]
+            bank.start(r, z[jump], r2[jump], JUMP_VEL)
+            self.tf[r] = t
+            self.blend_x[r] = 0.0
+            self.restarted = np.union1d(self.restarted, r)
 
     def _filter(self, rows: Rows, z: Array, r2: Array, part: npt.NDArray[np.int8], dt: Array,
                 t: float, arrival: float, offset: float, own: Array, seen: npt.NDArray[np.bool_]
