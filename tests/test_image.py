@@ -157,7 +157,7 @@ def test_exclude_rules() -> None:
 def test_boot_unit_runs_before_the_services() -> None:
     unit = (IMAGE / "files/etc/systemd/system/edge-image-boot.service").read_text()
     before = next(line for line in unit.splitlines() if line.startswith("Before="))
-    for u in ("edge-broker.service", "edge-correct.service", "ssh.service"):
+    for u in ("edge.service", "edge-broker.service", "edge-correct.service", "ssh.service"):
         assert u in before
     assert "ExecStart=/usr/local/sbin/edge-image-boot boot" in unit
 

@@ -14,7 +14,7 @@ import pytest
 from edge import config, discovery
 
 ROOT = Path(__file__).resolve().parent.parent
-UNITS = ("edge-broker.service", "edge-correct.service", "edge.target")
+UNITS = ("edge.service", "edge-broker.service", "edge-correct.service", "edge.target")
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
 MAX_EXPOSURE = 1.5  # systemd-analyze security's 0–10 scale; 1.5 is well inside "OK"
 
@@ -38,7 +38,8 @@ def values(path: Path, key: str) -> list[str]:
     return [v for _, k, v in unit_entries(path) if k == key]
 
 
-@pytest.mark.parametrize(("unit", "command"), [("edge-broker.service", "broker"),
+@pytest.mark.parametrize(("unit", "command"), [("edge.service", "run"),
+                                               ("edge-broker.service", "broker"),
                                                ("edge-correct.service", "correct")])
 def test_the_services_declare_what_the_issue_asks(unit: str, command: str) -> None:
     path = ROOT / "systemd" / unit
@@ -53,6 +54,19 @@ def test_the_services_declare_what_the_issue_asks(unit: str, command: str) -> No
     for key in ("WatchdogSec", "MemoryMax", "RestrictAddressFamilies", "Documentation"):
         assert values(path, key), key
     assert float(values(path, "WatchdogSec")[0]) >= 10
+
+
+def test_one_layout_at_a_time() -> None:
+    """edge.service (`edge run`) and the two-service layout bind the same ports: each conflicts
+    with the other, and edge.target pulls in only what is enabled into it."""
+    one = ROOT / "systemd" / "edge.service"
+    assert set(" ".join(values(one, "Conflicts")).split()) == {"edge-broker.service",
+                                                                "edge-correct.service"}
+    for unit in ("edge-broker.service", "edge-correct.service"):
+        assert values(ROOT / "systemd" / unit, "Conflicts") == ["edge.service"]
+    target = ROOT / "systemd" / "edge.target"
+    assert not values(target, "Wants") and not values(target, "Requires")
+    assert values(one, "ReadWritePaths") == ["-/etc/edge"]  # edge tune persists settings
 
 
 def test_the_daemon_survives_a_broker_restart() -> None:
@@ -88,9 +102,9 @@ class Installed:
     edited: str
 
 
-def _install(root: Path) -> subprocess.CompletedProcess[str]:
-    out = subprocess.run([str(ROOT / "scripts" / "install"), "--root", str(root), "--no-deps"],
-                         capture_output=True, text=True, timeout=180, check=False)
+def _install(root: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    out = subprocess.run([str(ROOT / "scripts" / "install"), "--root", str(root), "--no-deps",
+                          *extra], capture_output=True, text=True, timeout=180, check=False)
     assert out.returncode == 0, out.stdout + out.stderr
     return out
 
@@ -139,8 +153,22 @@ def test_enabled(installed: Installed) -> None:
         pytest.skip("no systemctl")
     etc = installed.root / "etc/systemd/system"
     assert (etc / "multi-user.target.wants/edge.target").is_symlink()
-    for unit in UNITS[:2]:
-        assert (etc / "edge.target.wants" / unit).readlink() == Path("/etc/systemd/system") / unit
+    wants = etc / "edge.target.wants"
+    assert sorted(p.name for p in wants.iterdir()) == ["edge.service"]  # the default layout
+    assert (wants / "edge.service").readlink() == Path("/etc/systemd/system/edge.service")
+
+
+def test_split_layout_and_back(tmp_path: Path) -> None:
+    """--split enables the two services instead of edge.service; installing again without it
+    goes back: never both layouts in edge.target at once."""
+    if shutil.which("systemctl") is None:
+        pytest.skip("no systemctl")
+    wants = tmp_path / "etc/systemd/system/edge.target.wants"
+    _install(tmp_path, "--split")
+    assert sorted(p.name for p in wants.iterdir()) == ["edge-broker.service",
+                                                       "edge-correct.service"]
+    _install(tmp_path)
+    assert sorted(p.name for p in wants.iterdir()) == ["edge.service"]
 
 
 def test_user_created_once_and_only_where_there_is_a_passwd(installed: Installed) -> None:
@@ -191,7 +219,7 @@ def test_systemd_analyze_verify(installed: Installed) -> None:
     assert [ln for ln in (out.stdout + out.stderr).splitlines() if "edge" in ln] == []
 
 
-@pytest.mark.parametrize("unit", UNITS[:2])
+@pytest.mark.parametrize("unit", UNITS[:3])
 def test_systemd_analyze_security(installed: Installed, unit: str) -> None:
     root = _analysis_root(installed)
     out = subprocess.run([str(SYSTEMD_ANALYZE), "security", "--offline=yes", f"--root={root}",

@@ -489,3 +489,31 @@ def test_broker_watchdog_and_stopping(manager: Manager, tmp_path: Path) -> None:
     finally:
         assert _stop(p) == 0
     assert manager.wait("STOPPING", 2.0)
+
+
+@pytest.mark.skipif(not HAVE_BROKER, reason="edge.broker not written yet")
+def test_edge_run_is_one_service(manager: Manager, tmp_path: Path) -> None:
+    """edge.service runs `edge run`: READY once listening with the daemon attached, WATCHDOG
+    from the broker's loop (which on amqtt also turns the daemon's ticks), the daemon's status
+    on the broker, STOPPING on SIGTERM and a clean exit."""
+    port = free_port()
+    argv = _broker_argv(tmp_path, port)
+    argv[argv.index("broker")] = "run"
+    env = _env(manager, WATCHDOG_USEC="400000", STATE_DIRECTORY=str(tmp_path / "state"))
+    p = _spawn(argv, env, tmp_path / "run.log")
+    try:
+        assert manager.wait("READY", 20.0), (tmp_path / "run.log").read_text()
+        assert mqtt_handshake("127.0.0.1", port, timeout=2.0)
+        pings = manager.wait("WATCHDOG", 3.0, count=5)
+        assert len(pings) >= 5, (pings, (tmp_path / "run.log").read_text())
+        c = PahoClient(HOST, port)
+        try:
+            c.client.subscribe("edge/status", 0)
+            msg = c.messages.get(timeout=10.0)  # the in-process daemon's retained status
+            assert msg.topic == "edge/status" and b"online" in msg.payload, msg.payload[:200]
+        finally:
+            c.close()
+        assert len(manager.lines("READY")) == 1
+    finally:
+        assert _stop(p) == 0, (tmp_path / "run.log").read_text()
+    assert manager.wait("STOPPING", 2.0)

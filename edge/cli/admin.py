@@ -84,7 +84,7 @@ def users_add(ctx: click.Context, name: str, role: str, sensor: str, password: s
     click.echo(f"{name}: {role}{' for ' + sensor if sensor else ''} in {path}")
     if password is None:
         click.echo(f"password: {secret}")
-    click.echo("restart the broker (edge run, or systemctl restart edge-broker) to use it")
+    click.echo("restart the broker (edge run, or systemctl restart edge.target) to use it")
 
 
 @users_group.command("remove")

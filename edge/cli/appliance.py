@@ -72,7 +72,7 @@ def _appliance(ctx: click.Context, backend: str | None, host: str | None, port: 
 @listen_options
 @click.option("--separate", is_flag=True,
               help="The broker and the daemon as two supervised child processes (as the "
-                   "appliance image's two services run them) instead of one process.")
+                   "two-service layout's units run them) instead of one process.")
 @click.pass_context
 def run(ctx: click.Context, backend: str | None, host: str | None, port: int | None,
         ws_port: int | None, http_port: int | None, separate: bool) -> None:
