@@ -182,12 +182,15 @@ def _reference_text(f: frame.Frame) -> bytes:
     return ("\n".join(out) + "\n").encode()
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(0, 6),
-       kind=st.sampled_from(["uniform", "halves", "zeros", "large"]))
-def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str) -> None:
-    """The one-call serializer gives the plain per-line "%.4f" text: at halves of 0.1 mm, at
-    ±0 and tiny negatives, far away, with lost bodies among tracked ones."""
+       kind=st.sampled_from(["uniform", "halves", "zeros", "large", "near_halves"]),
+       lost_last=st.booleans())
+def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str,
+                                                 lost_last: bool) -> None:
+    """Both serializers (the look-up writer for 3+ tracked bodies before the lost ones, the
+    one-call format otherwise) give the plain per-line "%.4f" text: at halves of 0.1 mm and
+    next to them, at ±0 and tiny negatives, far away, with lost bodies among tracked ones."""
     rng = np.random.default_rng(seed)
     bodies = []
     for i in range(n):
@@ -198,8 +201,13 @@ def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str) -
             xyz = rng.choice([0.0, -0.0, -1e-5, 4e-5, -4.9999e-5, 5e-5], (J, 3))
         elif kind == "large":
             xyz = xyz * rng.choice([1.0, 1e3, 1e6], (J, 3))
+        elif kind == "near_halves":  # a count of 0.1 mm ± a hair, either side of the tie
+            xyz = (rng.integers(-9_999_999, 9_999_999, (J, 3))
+                   + rng.choice([0.5, 0.49999, 0.500001, 0.0, 0.25], (J, 3))) / 1e4
         lost = rng.random() < 0.2
         bodies.append(frame.Body(str(i)) if lost else
                       frame.Body(str(i), xyz, rng.integers(0, 5, J).astype(np.int8)))
+    if lost_last:  # SensorPipeline.tick's order
+        bodies.sort(key=lambda b: b.lost)
     f = frame.Frame(seed, 0.25, tuple(bodies), {"src": "1"})
-    assert frame.serialize(f) == _reference_text(f)
+    assert frame.serialize(f) == _reference_text(f) == frame.serialize_reference(f)

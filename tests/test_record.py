@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 from click.testing import CliRunner
 from conftest import PASSWORD, BrokerProcess, PahoClient
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_daemon import OUT, RAW, Publisher, start_daemon, wait_for
 
 from edge.cli import cli
@@ -99,3 +101,17 @@ def test_shift_moves_seq_and_t() -> None:
 
     assert shift("SKEL/1 seq=5 t=1.5 src=2\nbody 1 lost\n", 10, 2.0) == \
         "SKEL/1 seq=15 t=3.500000 src=2\nbody 1 lost\n"
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10, 10)),
+       topic=st.text(max_size=20),
+       payload=st.one_of(st.text(max_size=60),
+                         st.text(alphabet=st.characters(min_codepoint=9, max_codepoint=127),
+                                 max_size=60)))
+def test_a_record_line_is_what_json_dumps_writes(t: float, topic: str, payload: str) -> None:
+    """``Record.to_json`` (its own quoting of the usual printable-ASCII-and-newline payload)
+    writes exactly what ``json.dumps`` writes, for any time, topic and payload."""
+    rec = recording.Record(t, topic, "SKEL/1 seq=1 t=0\n" + payload)
+    assert rec.to_json() == json.dumps({"t": round(rec.t, 6), "topic": rec.topic,
+                                        "payload": rec.payload}, separators=(",", ":"))

@@ -136,3 +136,32 @@ def test_clean_drops_what_the_daemon_drops_and_goes_on() -> None:
     after = [r for r in out if 1.5 < r.t <= 2.5]
     assert len(after) >= 59
     assert all(frame.parse(r.payload).bodies for r in after)
+
+
+def test_the_batched_centres_are_each_bodys_own() -> None:
+    """``_centres`` (one stacked mean for the frame) gives bit for bit what ``centre`` gives
+    body by body, and the largest |coordinate|, NaN when a coordinate is not a number."""
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        bodies = []
+        for i in range(int(rng.integers(0, 7))):
+            if rng.random() < 0.2:
+                bodies.append(frame.Body(str(i)))
+                continue
+            xyz = rng.normal(size=(25, 3)) * rng.choice([1e-3, 1.0, 40.0])
+            bodies.append(frame.Body(str(i), xyz, STATES))
+        got = sanity._centres(tuple(bodies))
+        assert got is not None
+        for b, c in zip(bodies, got[0], strict=True):
+            ref = sanity.centre(b)
+            assert (c is None) == (ref is None)
+            if c is not None and ref is not None:
+                assert c.tobytes() == ref.tobytes()
+        tracked = [b.xyz for b in bodies if b.xyz is not None]
+        assert got[1] == (np.abs(np.stack(tracked)).max() if tracked else 0.0)
+    bad = body()
+    assert bad.xyz is not None
+    bad.xyz[3, 1] = np.nan
+    got = sanity._centres((body(), bad))
+    assert got is not None and np.isnan(got[1])
+    assert sanity._centres((body(), frame.Body("2", np.zeros((3, 3)), STATES[:3]))) is None

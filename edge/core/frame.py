@@ -33,6 +33,7 @@ STATE_OF = {"N": N, "I": I, "T": T, "F": F, "E": E, "0": N, "1": I, "2": T}
 
 MAX_BODIES = 6
 MAX_BYTES = 65536
+FEW = 3  # tracked bodies from which serialize's look-up writer costs less than a format call
 
 Xyz = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
@@ -315,10 +316,32 @@ def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
 def serialize(frame: Frame) -> bytes:
     """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips.
 
-    One format call for the whole frame; its cells (body id, then x y z state per joint) are
-    laid out by C-level zips of each body's columns. (Formatting the coordinates as integer
-    parts and ``%04d`` decimals, or laying the cells out in an object array, measured slower.)
+    Three or more tracked bodies (before any lost one, as ``SensorPipeline.tick`` orders
+    them) are written by table look-ups over all their numbers at once (``_lines``: ~1.5× as
+    fast for 6 bodies, the same for 3); fewer, or numbers those tables do not take, by one
+    ``%`` format call (``serialize_reference``). Both give exactly the text of ``"%.4f"``
+    for each coordinate.
     """
+    bodies = frame.bodies
+    k = 0
+    while k < len(bodies) and bodies[k].xyz is not None and bodies[k].state is not None:
+        k += 1
+    if k < FEW or any(b.xyz is not None and b.state is not None for b in bodies[k:]):
+        return serialize_reference(frame)
+    text = _lines(frame.topology, [b.id for b in bodies[:k]],
+                  [b.xyz for b in bodies[:k] if b.xyz is not None],
+                  [b.state for b in bodies[:k] if b.state is not None])
+    if text is None:
+        return serialize_reference(frame)
+    head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
+    head.extend(f"{key}={v}" for key, v in frame.extra.items())
+    tail = "".join([f"body {b.id} lost\n" for b in bodies[k:]])
+    return b"".join(((" ".join(head) + "\n").encode("ascii"), text, tail.encode("ascii")))
+
+
+def serialize_reference(frame: Frame) -> bytes:
+    """``serialize`` by one ``%`` format call for the whole frame; its cells (body id, then x y
+    z state per joint) are laid out by C-level zips of each body's columns."""
     head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
     head.extend(f"{k}={v}" for k, v in frame.extra.items())
     lost = tuple(b.xyz is None or b.state is None for b in frame.bodies)
@@ -330,3 +353,75 @@ def serialize(frame: Frame) -> bytes:
             values += chain.from_iterable(zip(x, y, z, [LETTERS[s] for s in body.state.tolist()],
                                               strict=True))
     return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(values)).encode("ascii")
+
+
+# -- the look-up writer --------------------------------------------------------------------
+# A joint line is a row of 4-byte words: its name (NUL-padded), then per coordinate a space,
+# the integer part with its sign, a point and the four decimals, then " <state>\n"; the NUL
+# bytes are dropped at the end. Each word comes from a table: the integer parts 0…999 with and
+# without "-", the decimals 0000…9999, the state letters.
+
+
+def _word(text: str) -> int:
+    return int(np.frombuffer(text.encode("ascii").ljust(4, b"\0"), dtype=np.uint32)[0])
+
+
+@cache
+def _tables() -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.uint32], npt.NDArray[np.uint32]]:
+    """Integer part + 1000·negative → its word, decimals → word, state → word."""
+    ints = np.array([_word(sign + str(v)) for sign in ("", "-") for v in range(1000)],
+                    dtype=np.uint32)
+    decimals = np.frombuffer("".join(f"{i:04d}" for i in range(10000)).encode(), np.uint32)
+    states = np.array([_word(f" {c}\n") for c in LETTERS], dtype=np.uint32)
+    return ints, decimals, states
+
+
+@lru_cache(maxsize=16)
+def _rows(name: str) -> tuple[npt.NDArray[np.uint32], int]:
+    """A topology's joint lines with their literal words filled in (J, W), and the words of
+    the name."""
+    joints = topology.get(name).joints
+    nw = max((len(j) + 3) // 4 for j in joints)
+    tpl = np.zeros((len(joints), nw + 13), dtype=np.uint32)
+    for i, j in enumerate(joints):
+        tpl[i, :nw] = np.frombuffer(j.encode("ascii").ljust(4 * nw, b"\0"), dtype=np.uint32)
+        tpl[i, nw:nw + 12:4] = _word(" ")
+        tpl[i, nw + 2:nw + 12:4] = _word(".")
+    return tpl, nw
+
+
+def _lines(name: str, ids: list[str], xyz: list[Xyz], state: list[States]) -> bytes | None:
+    """``body <id>`` and the joint lines of each tracked body (``xyz (J,3)``, ``state (J,)``),
+    or None when a number is not finite, not under 999 in magnitude, or within 1e-5 of 0.1 mm of a
+    rounding tie (then Python's formatting decides), or an id is too long for a row.
+    Otherwise ``rint(|x|·10⁴)`` is the correctly rounded count of 0.1 mm that ``"%.4f"``
+    writes (|x|·10⁴ is within 1e-9 of the exact product), and the sign is x's own, as
+    ``"%.4f"`` writes ``-0.0000``."""
+    tpl, nw = _rows(name)
+    n_joints, K = len(tpl), len(ids)
+    if any(p.shape != (n_joints, 3) for p in xyz) or any(s.shape != (n_joints,) for s in state):
+        return None
+    width = 4 * tpl.shape[1]
+    heads = [f"body {i}\n".encode("ascii") for i in ids]
+    if any(len(h) > width or b"\0" in h for h in heads):  # (a NUL would be dropped)
+        return None
+    x = np.concatenate(xyz).astype(np.float64, copy=False)  # (K·J,3)
+    scaled = np.abs(x) * 1e4
+    n = np.rint(scaled)  # half to even, as at a tie (which is excluded below)
+    scaled -= n
+    if not (np.abs(scaled, out=scaled).max() < 0.49999 and n.max() < 9.99e6):  # NaN fails too
+        return None
+    whole, dec = np.divmod(n.astype(np.intp), 10000)
+    whole += 1000 * np.signbit(x)
+    ints, decimals, states = _tables()
+    buf = np.empty((K, n_joints + 1, tpl.shape[1]), dtype=np.uint32)
+    buf[:, 1:] = tpl
+    buf[:, 0] = np.frombuffer(b"".join([h.ljust(width, b"\0") for h in heads]),
+                              dtype=np.uint32).reshape(K, -1)
+    rows = buf[:, 1:]  # (K,J,W), a view
+    rows[..., nw + 1:nw + 12:4] = ints[whole].reshape(K, n_joints, 3)
+    rows[..., nw + 3:nw + 12:4] = decimals[dec].reshape(K, n_joints, 3)
+    rows[..., -1] = states[np.concatenate(state)].reshape(K, n_joints)
+    raw = buf.view(np.uint8).reshape(-1)
+    text: bytes = raw[raw != 0].tobytes()
+    return text

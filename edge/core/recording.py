@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -18,6 +19,19 @@ from pathlib import Path
 from typing import IO
 
 from edge.errors import RecordingError
+
+_ESCAPED = bytes(i for i in range(32) if i != 10) + b'"\\\x7f'  # what json escapes, but "\n"
+
+
+def _quote(text: str) -> str:
+    """``text`` as ``json.dumps`` writes a string (``ensure_ascii``). A SKEL/1 payload is
+    printable ASCII and newlines, whose only escape is ``\\n``: that is done by one replace
+    (json's own encoder, for anything else, costs 2–3× as much per payload)."""
+    if text.isascii():
+        data = text.encode("ascii")
+        if len(data.translate(None, _ESCAPED)) == len(data):
+            return '"' + text.replace("\n", "\\n") + '"'
+    return json.encoder.encode_basestring_ascii(text)
 
 
 @dataclass(frozen=True)
@@ -29,8 +43,14 @@ class Record:
     payload: str
 
     def to_json(self) -> str:
-        return json.dumps({"t": round(self.t, 6), "topic": self.topic, "payload": self.payload},
-                          separators=(",", ":"))
+        """``{"t":…,"topic":…,"payload":…}``, compact: exactly what ``json.dumps`` writes
+        (float repr, ASCII strings), without building an encoder for every line."""
+        t = round(self.t, 6)
+        if type(t) is not float or not math.isfinite(t):  # an int, NaN/Infinity: json's way
+            return json.dumps({"t": t, "topic": self.topic, "payload": self.payload},
+                              separators=(",", ":"))
+        return (f'{{"t":{float.__repr__(t)},"topic":{_quote(self.topic)},'
+                f'"payload":{_quote(self.payload)}}}')
 
 
 def parse_line(line: str, where: str) -> Record:

@@ -92,6 +92,27 @@ def centre(body: Body) -> Vec | None:
     return mean
 
 
+def _centres(bodies: tuple[Body, ...]) -> tuple[list[Vec | None], float] | None:
+    """Every body's ``centre`` and the largest |coordinate| of the frame (NaN if any is
+    not a number), from one stacked array: the per-body loop's results, a few calls instead
+    of several per body. None when the bodies do not stack (different shapes)."""
+    xyz = [b.xyz for b in bodies if b.xyz is not None and len(b.xyz)]
+    out: list[Vec | None] = [None] * len(bodies)
+    if not xyz:
+        return out, 0.0
+    try:
+        stacked = np.asarray(np.stack(xyz), dtype=np.float64)
+    except ValueError:
+        return None
+    means = stacked.mean(axis=1)  # (K,3): the same sums, in the same order, as each body's
+    k = 0
+    for i, b in enumerate(bodies):
+        if b.xyz is not None and len(b.xyz):
+            out[i] = means[k]
+            k += 1
+    return out, float(np.abs(stacked).max())
+
+
 class Tracker:
     """One sensor's clock and body places; ``check`` each frame in arrival order."""
 
@@ -110,11 +131,14 @@ class Tracker:
         t = fr.t
         if not math.isfinite(t) or abs(t) > lim.max_abs_time:
             return Verdict(BAD_TIME, detail=f"t={t!r}")
-        for body in fr.bodies:
-            if body.xyz is not None and not (np.abs(body.xyz) <= lim.room).all():
-                worst = float(np.nanmax(np.abs(body.xyz))) if np.isfinite(body.xyz).any() else t
-                return Verdict(OUT_OF_ROOM, detail=f"body {body.id}: |coordinate| {worst:.4g} m "
-                               f"> {lim.room:g} m")
+        centres = _centres(fr.bodies)
+        if centres is None or not centres[1] <= lim.room:  # (NaN fails this too)
+            for body in fr.bodies:
+                if body.xyz is not None and not (np.abs(body.xyz) <= lim.room).all():
+                    worst = (float(np.nanmax(np.abs(body.xyz))) if np.isfinite(body.xyz).any()
+                             else t)
+                    return Verdict(OUT_OF_ROOM, detail=f"body {body.id}: |coordinate| "
+                                   f"{worst:.4g} m > {lim.room:g} m")
         offset = t - arrival
         ref = self.reference()
         reset = False
@@ -133,17 +157,19 @@ class Tracker:
             self.places.clear()
             reset = True
         self.clock_candidates.clear()
-        verdict = self._places(fr, t, reset)
+        verdict = self._places(fr, t, reset, centres[0] if centres is not None else None)
         if verdict.reason is None:
             self.offsets.append(offset)
         return verdict
 
-    def _places(self, fr: Frame, t: float, reset: bool) -> Verdict:
+    def _places(self, fr: Frame, t: float, reset: bool,
+                centres: list[Vec | None] | None = None) -> Verdict:
+        """``centres``: each body's ``centre`` when already computed (``_centres``)."""
         lim = self.limits
         restart: list[str] = []
         seen: dict[str, Vec] = {}
-        for body in fr.bodies:
-            c = centre(body)
+        for i, body in enumerate(fr.bodies):
+            c = centres[i] if centres is not None else centre(body)
             if c is None:
                 self.places.pop(body.id, None)
                 continue
@@ -151,7 +177,8 @@ class Tracker:
             place = self.places.get(body.id)
             if place is None:
                 continue
-            dist = float(np.linalg.norm(c - place.centre))
+            d = c - place.centre
+            dist = math.sqrt(d.dot(d))  # np.linalg.norm(d), without its dispatch
             dt = max(t - place.t, 1e-3)
             if dist <= lim.jump or dist <= lim.speed * dt:
                 place.moved.clear()
