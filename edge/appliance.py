@@ -22,6 +22,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ class DaemonThread:
     current: daemon.Daemon | None = None
     thread: threading.Thread | None = None
     backoff: Backoff = field(default_factory=lambda: Backoff(0.5, 5.0))
+    wants: Callable[[str], bool] | None = None  # the broker's subscriptions (Mosquitto's log)
 
     def start(self) -> None:
         self.thread = threading.Thread(target=self._serve, name="edge-correct", daemon=True)
@@ -53,6 +55,7 @@ class DaemonThread:
     def _serve(self) -> None:
         while not self.stop.is_set():
             self.current = daemon.Daemon(self.cfg, self.path)
+            self.current.wants = self.wants
             if self.stop.is_set():
                 return
             try:
@@ -201,6 +204,8 @@ def run(cfg: config.Config, config_path: Path | None) -> int:
         if b.embedded is not None:
             inside.append(LocalDaemon(dcfg, config_path, b))
         else:
+            if b.interest is not None:  # Mosquitto's subscriptions, from its log
+                worker.wants = b.interest.wants
             worker.start()
 
     def stop() -> None:

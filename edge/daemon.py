@@ -21,6 +21,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -114,6 +115,7 @@ class Daemon:
         self.broker: dict[str, Any] = {}  # the newest edge/broker document
         self.fused = (fusion.Fused(cfg, self.started, fusion.state_path())
                       if cfg.fusion.enabled else None)
+        self.wants: Callable[[str], bool] | None = None  # whether a topic has subscribers
 
     # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -417,8 +419,10 @@ class Daemon:
         if not rc.enabled:
             return
         topic = f"{rc.prefix}/{name}"
-        wants = getattr(self.client, "wants", None)  # in the broker's process: its subscriptions
-        if wants is not None and not wants(topic):
+        # in the broker's process (edge run), its subscriptions: amqtt's own table, or
+        # Mosquitto's log (edge.broker.interest); elsewhere nobody can tell, so always
+        wants = self.wants or getattr(self.client, "wants", None)
+        if rc.on_demand and wants is not None and not wants(topic):
             s.rigger = None  # nobody reads it: no solve; a new reader's first frame starts afresh
             return
         if s.rigger is None:

@@ -54,6 +54,7 @@ class Running:
     tls_port: int = 0
     breaches: limits.Breaches | None = None  # what the broker refused, by kind
     embedded: Any = None  # the amqtt broker object itself (None for Mosquitto): edge.appliance
+    interest: Any = None  # Mosquitto's subscriptions (edge.broker.interest), None for amqtt
 
     @property
     def local_host(self) -> str:

@@ -36,6 +36,7 @@ from edge.broker.common import (
     check_tls,
     report,
 )
+from edge.broker.interest import Interest
 from edge.errors import ConfigError, EdgeError
 
 log = logging.getLogger("edge.broker")
@@ -96,6 +97,7 @@ def mosquitto_conf(b: config.Broker, files: MosquittoFiles | None = None) -> str
         "log_type warning",
         "log_type notice",
         "log_type information",
+        "log_type subscribe",  # who wants what: edge.broker.interest
         "log_timestamp_format %Y-%m-%dT%H:%M:%S",
         "sys_interval 5",  # $SYS/broker/clients/connected, relayed into edge/broker
         "",
@@ -232,8 +234,10 @@ def _mosquitto_files(b: config.Broker, access: users.Access, run_dir: Path
     return files, written, login
 
 
-async def _relay_log(stream: asyncio.StreamReader, breaches: limits.Breaches) -> None:
-    """Pass Mosquitto's log on to our stderr, counting the refusals in it; until EOF."""
+async def _relay_log(stream: asyncio.StreamReader, breaches: limits.Breaches,
+                     interest: Interest | None = None) -> None:
+    """Pass Mosquitto's log on to our stderr, counting the refusals in it and following its
+    clients' subscriptions (``interest``); until EOF."""
     out = getattr(sys.stderr, "buffer", None)
     while True:
         try:
@@ -247,9 +251,12 @@ async def _relay_log(stream: asyncio.StreamReader, breaches: limits.Breaches) ->
             out.flush()
         else:
             sys.stderr.write(line.decode(errors="replace"))
-        kind = mosquitto_breach(line.decode(errors="replace"))
+        text = line.decode(errors="replace")
+        kind = mosquitto_breach(text)
         if kind is not None:
             breaches.count(kind)
+        if interest is not None:
+            interest.feed(text)
 
 async def _listen_sys(reader: asyncio.StreamReader, seen: list[int]) -> None:
     """Read the reporter's packets; keep the newest client count in ``seen``."""
@@ -347,7 +354,9 @@ async def _mosquitto(b: config.Broker) -> AsyncIterator[Running]:
         raise EdgeError(f"broker.mosquitto_bin = {b.mosquitto_bin!r}: cannot run it "
                         f"({exc.strerror or exc}); install the mosquitto package") from None
     assert proc.stderr is not None
-    relay = asyncio.create_task(_relay_log(proc.stderr, breaches), name="edge-mosquitto-log")
+    interest = Interest()
+    relay = asyncio.create_task(_relay_log(proc.stderr, breaches, interest),
+                                name="edge-mosquitto-log")
     exited: asyncio.Future[int] = loop.create_future()
     stopping = False
 
@@ -358,7 +367,8 @@ async def _mosquitto(b: config.Broker) -> AsyncIterator[Running]:
             exited.set_result(code or 1)
 
     watcher = asyncio.create_task(watch(), name="edge-mosquitto-watch")
-    running = Running("mosquitto", b.host, b.port, b.ws_port, exited, b.tls_port, breaches)
+    running = Running("mosquitto", b.host, b.port, b.ws_port, exited, b.tls_port, breaches,
+                      interest=interest)
     reporter: asyncio.Task[None] | None = None
     try:
         await _until_listening(running.local_host, [p for p in (b.port, b.ws_port) if p],

@@ -189,7 +189,8 @@ def swing(u: Arr, r: Arr, d: Arr) -> Arr:
         alt /= np.maximum(np.linalg.norm(alt, axis=-1, keepdims=True), 1e-12)
         half = 2.0 * np.vecdot(alt, r)[..., None] * alt - r
         out = np.where(flat[..., None], half, out)
-    return out
+    res: Arr = out
+    return res
 
 
 # Shepperd: 4 q_i q_j as an affine map of the matrix entries m00 … m22 (row-major)

@@ -186,5 +186,5 @@ def kinect_joints(motion: Motion) -> Array:
     idx_a = [_find(motion.names, _MAP[j][0]) for j in topo.joints]
     idx_b = [_find(motion.names, _MAP[j][1]) for j in topo.joints]
     w = np.array([_MAP[j][2] for j in topo.joints])[None, :, None]
-    xyz = (1.0 - w) * motion.xyz[:, idx_a] + w * motion.xyz[:, idx_b]
-    return xyz * motion.scale
+    xyz: Array = ((1.0 - w) * motion.xyz[:, idx_a] + w * motion.xyz[:, idx_b]) * motion.scale
+    return xyz
