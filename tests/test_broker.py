@@ -126,6 +126,24 @@ def test_websocket_client_receives(broker: BrokerProcess, mqtt_client: Clients,
     assert sub.connected.is_set()
 
 
+def test_every_kind_of_subscriber_gets_every_message_in_order(
+        broker: BrokerProcess, mqtt_client: Clients, topic: str) -> None:
+    """One stream to QoS 0 and QoS 1 subscribers over TCP and a QoS 0 one over WebSockets (on
+    amqtt the first kind gets one PUBLISH encoded once per message, edge.broker.fanout; the
+    others amqtt's own per-copy flow), with payloads from empty to 20 KB: each gets them all,
+    intact, in order."""
+    subs = [mqtt_client(broker), mqtt_client(broker), mqtt_client(broker),
+            mqtt_client(broker, transport="websockets")]
+    for sub, qos in zip(subs, (0, 0, 1, 0), strict=True):
+        sub.subscribe(topic, qos)
+    pub = mqtt_client(broker)
+    payloads = [b"", b"x", bytes(range(256)) * 80] + [b"%d " % i * (i * 37) for i in range(30)]
+    for p in payloads:
+        pub.publish(topic, p)
+    for sub in subs:
+        assert [bytes(sub.expect().payload) for _ in payloads] == payloads
+
+
 def test_retained_message(broker: BrokerProcess, mqtt_client: Clients, topic: str) -> None:
     pub = mqtt_client(broker)
     pub.publish(topic, b"state", retain=True)

@@ -60,6 +60,7 @@ from edge.broker.common import (
     check_tls,
     report,
 )
+from edge.broker.fanout import broadcast
 from edge.broker.guard import _Conn, _GuardedReader, _GuardedWriter, drop_reason
 from edge.errors import EdgeError
 
@@ -339,6 +340,11 @@ class _GuardedBroker(_AmqttBroker):  # type: ignore[misc]
         if self.tap is not None and topic is not None and data is not None:
             self.tap(topic, data)
         await super()._broadcast_message(session, topic, data, force_qos)
+
+    async def _run_broadcast(self, running_tasks: Any) -> None:
+        """One queued message to its subscribers; QoS 0 copies to TCP clients encoded once and
+        written at once (``edge.broker.fanout``), the rest as amqtt does."""
+        await broadcast(self, await self._broadcast_queue.get(), running_tasks)
 
     def wanted(self, topic: str) -> bool:
         """Whether any client subscribes to ``topic`` now (its filters, wildcards included):
