@@ -141,13 +141,14 @@ def cpu_of(argv: list[str], env: dict[str, str] | None = None) -> float:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def whole_process(work: Path, seconds: float, repeats: int) -> dict[str, tuple[float, float]]:
+def whole_process(work: Path, seconds: float, repeats: int, base: str = BASE
+                  ) -> dict[str, tuple[float, float]]:
     """µs of CPU per raw body-frame, start-up subtracted (best and worst of ``repeats``)."""
     rec, one = work / "six.jsonl", work / "one.jsonl"
     n = recording(rec, 6, seconds) * 6
     one.write_text(rec.read_text().splitlines()[0] + "\n")
     tree = work / "tree"
-    tar = subprocess.run(["git", "archive", BASE, "edge"], cwd=ROOT, capture_output=True,
+    tar = subprocess.run(["git", "archive", base, "edge"], cwd=ROOT, capture_output=True,
                          check=True).stdout
     with tarfile.open(fileobj=BytesIO(tar)) as t:
         t.extractall(tree, filter="data")
@@ -156,7 +157,7 @@ def whole_process(work: Path, seconds: float, repeats: int) -> dict[str, tuple[f
     env_now = {**os.environ, "PYTHONPATH": str(ROOT)}
     runs: dict[str, tuple[list[str], dict[str, str]]] = {
         "paper (numpy)": ([py, str(ROOT / "scripts/paper_numpy.py")], env_now),
-        f"edge clean at {BASE}": ([py, "-m", "edge", "clean"], env_base),
+        f"edge clean at {base}": ([py, "-m", "edge", "clean"], env_base),
         "edge clean now": ([py, "-m", "edge", "clean"], env_now),
     }
     got: dict[str, list[float]] = {k: [] for k in runs}
@@ -202,7 +203,7 @@ def main() -> None:
         print(f"\nedge clean as a whole process, 6 people × {args.seconds:g} s at 30 Hz in, "
               f"60 Hz out: CPU µs per raw body-frame, start-up subtracted "
               f"(best–worst of {args.repeats})")
-        res = whole_process(Path(tmp), args.seconds, args.repeats)
+        res = whole_process(Path(tmp), args.seconds, args.repeats, args.base)
         paper = res["paper (numpy)"][0]
         for name, (lo, hi) in res.items():
             print(f"  {name:<24} {lo:7.1f}–{hi:<7.1f} paper/this {paper / lo:4.1f}×", flush=True)

@@ -356,72 +356,76 @@ def serialize_reference(frame: Frame) -> bytes:
 
 
 # -- the look-up writer --------------------------------------------------------------------
-# A joint line is a row of 4-byte words: its name (NUL-padded), then per coordinate a space,
-# the integer part with its sign, a point and the four decimals, then " <state>\n"; the NUL
-# bytes are dropped at the end. Each word comes from a table: the integer parts 0…999 with and
-# without "-", the decimals 0000…9999, the state letters.
+# A joint line is a row of 8-byte words: its name (NUL-padded), one word per coordinate
+# (" 1.2345" or " -1.2345": every value under 10 m, with its sign, in one word), and
+# " <state>\n"; each body's rows follow a row holding "body <id>\n". The NUL bytes are dropped
+# at the end. The coordinate words come from one table of every count of 0.1 mm under 10 m.
 
-
-def _word(text: str) -> int:
-    return int(np.frombuffer(text.encode("ascii").ljust(4, b"\0"), dtype=np.uint32)[0])
+LIMIT = 100_000  # 0.1 mm counts the table holds: |x| < 10 m
 
 
 @cache
-def _tables() -> tuple[npt.NDArray[np.uint32], npt.NDArray[np.uint32], npt.NDArray[np.uint32]]:
-    """Integer part + 1000·negative → its word, decimals → word, state → word."""
-    ints = np.array([_word(sign + str(v)) for sign in ("", "-") for v in range(1000)],
-                    dtype=np.uint32)
-    decimals = np.frombuffer("".join(f"{i:04d}" for i in range(10000)).encode(), np.uint32)
-    states = np.array([_word(f" {c}\n") for c in LETTERS], dtype=np.uint32)
-    return ints, decimals, states
+def _tables() -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.uint64]]:
+    """(count of 0.1 mm + LIMIT·negative → its word ``" [-]d.dddd"``, state → ``" S\n"``)."""
+    v = np.arange(LIMIT)
+    cells = np.zeros((2, LIMIT, 8), dtype=np.uint8)
+    digits = [v // 10000, v // 1000 % 10, v // 100 % 10, v // 10 % 10, v % 10]
+    for neg in (0, 1):
+        row = cells[neg]
+        row[:, 0] = ord(" ")
+        row[:, neg] = ord("-") if neg else ord(" ")
+        row[:, neg + 1] = digits[0] + 48
+        row[:, neg + 2] = ord(".")
+        for k in range(4):
+            row[:, neg + 3 + k] = digits[k + 1] + 48
+    words = cells.reshape(-1, 8).view(np.uint64).reshape(-1)
+    states = np.frombuffer(b"".join(f" {c}\n".encode().ljust(8, b"\0") for c in LETTERS),
+                           dtype=np.uint64)
+    return words, states
 
 
 @lru_cache(maxsize=16)
-def _rows(name: str) -> tuple[npt.NDArray[np.uint32], int]:
-    """A topology's joint lines with their literal words filled in (J, W), and the words of
-    the name."""
+def _rows(name: str) -> tuple[npt.NDArray[np.uint64], int]:
+    """A topology's joint lines with their names filled in (J, W words), and the words of the
+    name."""
     joints = topology.get(name).joints
-    nw = max((len(j) + 3) // 4 for j in joints)
-    tpl = np.zeros((len(joints), nw + 13), dtype=np.uint32)
+    nw = max((len(j) + 7) // 8 for j in joints)
+    tpl = np.zeros((len(joints), nw + 4), dtype=np.uint64)
     for i, j in enumerate(joints):
-        tpl[i, :nw] = np.frombuffer(j.encode("ascii").ljust(4 * nw, b"\0"), dtype=np.uint32)
-        tpl[i, nw:nw + 12:4] = _word(" ")
-        tpl[i, nw + 2:nw + 12:4] = _word(".")
+        tpl[i, :nw] = np.frombuffer(j.encode("ascii").ljust(8 * nw, b"\0"), dtype=np.uint64)
     return tpl, nw
 
 
 def _lines(name: str, ids: list[str], xyz: list[Xyz], state: list[States]) -> bytes | None:
     """``body <id>`` and the joint lines of each tracked body (``xyz (J,3)``, ``state (J,)``),
-    or None when a number is not finite, not under 999 in magnitude, or within 1e-5 of 0.1 mm of a
-    rounding tie (then Python's formatting decides), or an id is too long for a row.
+    or None when a number is not finite, not under 10 m in magnitude, or within 1e-5 of 0.1 mm
+    of a rounding tie (then Python's formatting decides), or an id is too long for a row.
     Otherwise ``rint(|x|·10⁴)`` is the correctly rounded count of 0.1 mm that ``"%.4f"``
-    writes (|x|·10⁴ is within 1e-9 of the exact product), and the sign is x's own, as
+    writes (|x|·10⁴ is within 1e-11 of the exact product), and the sign is x's own, as
     ``"%.4f"`` writes ``-0.0000``."""
     tpl, nw = _rows(name)
     n_joints, K = len(tpl), len(ids)
     if any(p.shape != (n_joints, 3) for p in xyz) or any(s.shape != (n_joints,) for s in state):
         return None
-    width = 4 * tpl.shape[1]
+    width = 8 * tpl.shape[1]
     heads = [f"body {i}\n".encode("ascii") for i in ids]
     if any(len(h) > width or b"\0" in h for h in heads):  # (a NUL would be dropped)
         return None
-    x = np.concatenate(xyz).astype(np.float64, copy=False)  # (K·J,3)
+    x = np.concatenate(xyz).reshape(K, n_joints, 3).astype(np.float64, copy=False)
     scaled = np.abs(x) * 1e4
     n = np.rint(scaled)  # half to even, as at a tie (which is excluded below)
     scaled -= n
-    if not (np.abs(scaled, out=scaled).max() < 0.49999 and n.max() < 9.99e6):  # NaN fails too
+    if not (np.abs(scaled, out=scaled).max() < 0.49999 and n.max() < LIMIT - 0.5):  # NaN: no
         return None
-    whole, dec = np.divmod(n.astype(np.intp), 10000)
-    whole += 1000 * np.signbit(x)
-    ints, decimals, states = _tables()
-    buf = np.empty((K, n_joints + 1, tpl.shape[1]), dtype=np.uint32)
+    index = n.astype(np.intp)
+    index += LIMIT * np.signbit(x)
+    words, states = _tables()
+    buf = np.empty((K, n_joints + 1, tpl.shape[1]), dtype=np.uint64)
     buf[:, 1:] = tpl
     buf[:, 0] = np.frombuffer(b"".join([h.ljust(width, b"\0") for h in heads]),
-                              dtype=np.uint32).reshape(K, -1)
-    rows = buf[:, 1:]  # (K,J,W), a view
-    rows[..., nw + 1:nw + 12:4] = ints[whole].reshape(K, n_joints, 3)
-    rows[..., nw + 3:nw + 12:4] = decimals[dec].reshape(K, n_joints, 3)
-    rows[..., -1] = states[np.concatenate(state)].reshape(K, n_joints)
+                              dtype=np.uint64).reshape(K, -1)
+    buf[:, 1:, nw:nw + 3] = words[index]
+    buf[:, 1:, -1] = states[np.concatenate(state).reshape(K, n_joints)]
     raw = buf.view(np.uint8).reshape(-1)
     text: bytes = raw[raw != 0].tobytes()
     return text
