@@ -31,6 +31,10 @@ N, I, T, F, E = 0, 1, 2, 3, 4  # noqa: E741 - the wire letters
 LETTERS = "NITFE"
 STATE_OF = {"N": N, "I": I, "T": T, "F": F, "E": E, "0": N, "1": I, "2": T}
 
+_STATE_CODE = np.full(256, -1, dtype=np.int8)  # a state letter's byte → its code, else -1
+for _letter, _code in STATE_OF.items():
+    _STATE_CODE[ord(_letter)] = _code
+
 MAX_BODIES = 6
 MAX_BYTES = 65536
 FEW = 3  # tracked bodies from which serialize's look-up writer costs less than a format call
@@ -181,13 +185,14 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
     if len(chunks) - 1 > max_bodies:
         raise _UnplainError
     index = topo.index
+    wire_order, in_order = list(topo.joints), _in_order(topo.n_joints)
     ids: list[str] = []
     lost: list[bool] = []
     xs: list[str] = []
     ys: list[str] = []
     zs: list[str] = []
     rows: list[list[int]] = []
-    codes: list[int] = []
+    letters: list[str] = []
     for chunk in chunks[1:]:
         line, _, block = chunk.partition("\n")
         head_words = line.split()
@@ -208,16 +213,27 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
         if len(cells) != 6 * n + 1 or cells[5::6].count("\n") != n:
             raise _UnplainError
         del cells[-1]  # the "" after the last newline
-        joints = list(map(index.__getitem__, cells[0::6]))  # KeyError: an unknown joint
-        if len(set(joints)) != len(joints):
-            raise _UnplainError
-        codes += map(STATE_OF.__getitem__, cells[4::6])
+        names = cells[0::6]
+        if names == wire_order:  # every joint once, in wire order (what serialize writes)
+            joints = in_order
+        else:
+            joints = list(map(index.__getitem__, names))  # KeyError: an unknown joint
+            if len(set(joints)) != len(joints):
+                raise _UnplainError
+        letters += cells[4::6]
         xs += cells[1::6]
         ys += cells[2::6]
         zs += cells[3::6]
         rows.append(joints)
         ids.append(head_words[0])
         lost.append(False)
+    # every state one letter of STATE_OF, looked up all at once
+    joined = "".join(letters)
+    if len(joined) != len(letters):
+        raise _UnplainError
+    codes = _STATE_CODE[np.frombuffer(joined.encode("ascii"), dtype=np.uint8)]
+    if len(codes) and codes.min() < 0:
+        raise _UnplainError
     # numpy converts each str as float() does; one call for every coordinate of the frame
     columns = np.array(xs + ys + zs, dtype=np.float64).reshape(3, -1)
     if len(set(ids)) != len(ids):
@@ -227,7 +243,7 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
         raise _UnplainError
     if all(r == _in_order(n_joints) for r in rows):  # every joint, in wire order: no scatter
         xyz = columns.T.reshape(n_tracked, n_joints, 3)
-        state = np.array(codes, dtype=np.int8).reshape(n_tracked, n_joints)
+        state = codes.reshape(n_tracked, n_joints)
     else:
         xyz = np.zeros((n_tracked, n_joints, 3))
         state = np.zeros((n_tracked, n_joints), dtype=np.int8)
