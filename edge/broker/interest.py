@@ -9,9 +9,10 @@ the log, so that the daemon in the same process (``edge run``) solves the rig on
 someone would get it, as it does inside the amqtt broker (``EmbeddedBroker.wanted``).
 
 It errs on the side of wanting: a filter is forgotten only when its client starts a clean
-session or disconnects from a clean one (unsubscribing is not logged apart from subscribing,
-so it is not followed: the filter stays until the client goes; a persistent session keeps its
-filters while away, as Mosquitto does), and a subscription line it cannot attribute to a
+session or disconnects from a clean one (Mosquitto's line for an unsubscription cannot be
+told from a subscription's, so ``log_type unsubscribe`` is not asked for: the filter stays
+until the client goes; a persistent session keeps its filters while away, as Mosquitto does),
+and a subscription line it cannot attribute to a
 connected client makes every topic wanted from then on. Filters are matched as MQTT does
 (``users.matches``); the readers' ACLs are not applied.
 """
