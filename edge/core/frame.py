@@ -31,8 +31,13 @@ N, I, T, F, E = 0, 1, 2, 3, 4  # noqa: E741 - the wire letters
 LETTERS = "NITFE"
 STATE_OF = {"N": N, "I": I, "T": T, "F": F, "E": E, "0": N, "1": I, "2": T}
 
+_STATE_CODE = np.full(256, -1, dtype=np.int8)  # a state letter's byte → its code, else -1
+for _letter, _code in STATE_OF.items():
+    _STATE_CODE[ord(_letter)] = _code
+
 MAX_BODIES = 6
 MAX_BYTES = 65536
+FEW = 3  # tracked bodies from which serialize's look-up writer costs less than a format call
 
 Xyz = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
@@ -180,13 +185,14 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
     if len(chunks) - 1 > max_bodies:
         raise _UnplainError
     index = topo.index
+    wire_order, in_order = list(topo.joints), _in_order(topo.n_joints)
     ids: list[str] = []
     lost: list[bool] = []
     xs: list[str] = []
     ys: list[str] = []
     zs: list[str] = []
     rows: list[list[int]] = []
-    codes: list[int] = []
+    letters: list[str] = []
     for chunk in chunks[1:]:
         line, _, block = chunk.partition("\n")
         head_words = line.split()
@@ -207,16 +213,27 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
         if len(cells) != 6 * n + 1 or cells[5::6].count("\n") != n:
             raise _UnplainError
         del cells[-1]  # the "" after the last newline
-        joints = list(map(index.__getitem__, cells[0::6]))  # KeyError: an unknown joint
-        if len(set(joints)) != len(joints):
-            raise _UnplainError
-        codes += map(STATE_OF.__getitem__, cells[4::6])
+        names = cells[0::6]
+        if names == wire_order:  # every joint once, in wire order (what serialize writes)
+            joints = in_order
+        else:
+            joints = list(map(index.__getitem__, names))  # KeyError: an unknown joint
+            if len(set(joints)) != len(joints):
+                raise _UnplainError
+        letters += cells[4::6]
         xs += cells[1::6]
         ys += cells[2::6]
         zs += cells[3::6]
         rows.append(joints)
         ids.append(head_words[0])
         lost.append(False)
+    # every state one letter of STATE_OF, looked up all at once
+    joined = "".join(letters)
+    if len(joined) != len(letters):
+        raise _UnplainError
+    codes = _STATE_CODE[np.frombuffer(joined.encode("ascii"), dtype=np.uint8)]
+    if len(codes) and codes.min() < 0:
+        raise _UnplainError
     # numpy converts each str as float() does; one call for every coordinate of the frame
     columns = np.array(xs + ys + zs, dtype=np.float64).reshape(3, -1)
     if len(set(ids)) != len(ids):
@@ -226,7 +243,7 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
         raise _UnplainError
     if all(r == _in_order(n_joints) for r in rows):  # every joint, in wire order: no scatter
         xyz = columns.T.reshape(n_tracked, n_joints, 3)
-        state = np.array(codes, dtype=np.int8).reshape(n_tracked, n_joints)
+        state = codes.reshape(n_tracked, n_joints)
     else:
         xyz = np.zeros((n_tracked, n_joints, 3))
         state = np.zeros((n_tracked, n_joints), dtype=np.int8)
@@ -315,10 +332,32 @@ def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
 def serialize(frame: Frame) -> bytes:
     """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips.
 
-    One format call for the whole frame; its cells (body id, then x y z state per joint) are
-    laid out by C-level zips of each body's columns. (Formatting the coordinates as integer
-    parts and ``%04d`` decimals, or laying the cells out in an object array, measured slower.)
+    Three or more tracked bodies (before any lost one, as ``SensorPipeline.tick`` orders
+    them) are written by table look-ups over all their numbers at once (``_lines``: ~1.5× as
+    fast for 6 bodies, the same for 3); fewer, or numbers those tables do not take, by one
+    ``%`` format call (``serialize_reference``). Both give exactly the text of ``"%.4f"``
+    for each coordinate.
     """
+    bodies = frame.bodies
+    k = 0
+    while k < len(bodies) and bodies[k].xyz is not None and bodies[k].state is not None:
+        k += 1
+    if k < FEW or any(b.xyz is not None and b.state is not None for b in bodies[k:]):
+        return serialize_reference(frame)
+    text = _lines(frame.topology, [b.id for b in bodies[:k]],
+                  [b.xyz for b in bodies[:k] if b.xyz is not None],
+                  [b.state for b in bodies[:k] if b.state is not None])
+    if text is None:
+        return serialize_reference(frame)
+    head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
+    head.extend(f"{key}={v}" for key, v in frame.extra.items())
+    tail = "".join([f"body {b.id} lost\n" for b in bodies[k:]])
+    return b"".join(((" ".join(head) + "\n").encode("ascii"), text, tail.encode("ascii")))
+
+
+def serialize_reference(frame: Frame) -> bytes:
+    """``serialize`` by one ``%`` format call for the whole frame; its cells (body id, then x y
+    z state per joint) are laid out by C-level zips of each body's columns."""
     head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
     head.extend(f"{k}={v}" for k, v in frame.extra.items())
     lost = tuple(b.xyz is None or b.state is None for b in frame.bodies)
@@ -330,3 +369,79 @@ def serialize(frame: Frame) -> bytes:
             values += chain.from_iterable(zip(x, y, z, [LETTERS[s] for s in body.state.tolist()],
                                               strict=True))
     return (" ".join(head) + _frame_format(frame.topology, lost) % tuple(values)).encode("ascii")
+
+
+# -- the look-up writer --------------------------------------------------------------------
+# A joint line is a row of 8-byte words: its name (NUL-padded), one word per coordinate
+# (" 1.2345" or " -1.2345": every value under 10 m, with its sign, in one word), and
+# " <state>\n"; each body's rows follow a row holding "body <id>\n". The NUL bytes are dropped
+# at the end. The coordinate words come from one table of every count of 0.1 mm under 10 m.
+
+LIMIT = 100_000  # 0.1 mm counts the table holds: |x| < 10 m
+
+
+@cache
+def _tables() -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.uint64]]:
+    """(count of 0.1 mm + LIMIT·negative → its word ``" [-]d.dddd"``, state → ``" S\n"``)."""
+    v = np.arange(LIMIT)
+    cells = np.zeros((2, LIMIT, 8), dtype=np.uint8)
+    digits = [v // 10000, v // 1000 % 10, v // 100 % 10, v // 10 % 10, v % 10]
+    for neg in (0, 1):
+        row = cells[neg]
+        row[:, 0] = ord(" ")
+        row[:, neg] = ord("-") if neg else ord(" ")
+        row[:, neg + 1] = digits[0] + 48
+        row[:, neg + 2] = ord(".")
+        for k in range(4):
+            row[:, neg + 3 + k] = digits[k + 1] + 48
+    words = cells.reshape(-1, 8).view(np.uint64).reshape(-1)
+    states = np.frombuffer(b"".join(f" {c}\n".encode().ljust(8, b"\0") for c in LETTERS),
+                           dtype=np.uint64)
+    return words, states
+
+
+@lru_cache(maxsize=16)
+def _rows(name: str) -> tuple[npt.NDArray[np.uint64], int]:
+    """A topology's joint lines with their names filled in (J, W words), and the words of the
+    name."""
+    joints = topology.get(name).joints
+    nw = max((len(j) + 7) // 8 for j in joints)
+    tpl = np.zeros((len(joints), nw + 4), dtype=np.uint64)
+    for i, j in enumerate(joints):
+        tpl[i, :nw] = np.frombuffer(j.encode("ascii").ljust(8 * nw, b"\0"), dtype=np.uint64)
+    return tpl, nw
+
+
+def _lines(name: str, ids: list[str], xyz: list[Xyz], state: list[States]) -> bytes | None:
+    """``body <id>`` and the joint lines of each tracked body (``xyz (J,3)``, ``state (J,)``),
+    or None when a number is not finite, not under 10 m in magnitude, or within 1e-5 of 0.1 mm
+    of a rounding tie (then Python's formatting decides), or an id is too long for a row.
+    Otherwise ``rint(|x|·10⁴)`` is the correctly rounded count of 0.1 mm that ``"%.4f"``
+    writes (|x|·10⁴ is within 1e-11 of the exact product), and the sign is x's own, as
+    ``"%.4f"`` writes ``-0.0000``."""
+    tpl, nw = _rows(name)
+    n_joints, K = len(tpl), len(ids)
+    if any(p.shape != (n_joints, 3) for p in xyz) or any(s.shape != (n_joints,) for s in state):
+        return None
+    width = 8 * tpl.shape[1]
+    heads = [f"body {i}\n".encode("ascii") for i in ids]
+    if any(len(h) > width or b"\0" in h for h in heads):  # (a NUL would be dropped)
+        return None
+    x = np.concatenate(xyz).reshape(K, n_joints, 3).astype(np.float64, copy=False)
+    scaled = np.abs(x) * 1e4
+    n = np.rint(scaled)  # half to even, as at a tie (which is excluded below)
+    scaled -= n
+    if not (np.abs(scaled, out=scaled).max() < 0.49999 and n.max() < LIMIT - 0.5):  # NaN: no
+        return None
+    index = n.astype(np.intp)
+    index += LIMIT * np.signbit(x)
+    words, states = _tables()
+    buf = np.empty((K, n_joints + 1, tpl.shape[1]), dtype=np.uint64)
+    buf[:, 1:] = tpl
+    buf[:, 0] = np.frombuffer(b"".join([h.ljust(width, b"\0") for h in heads]),
+                              dtype=np.uint64).reshape(K, -1)
+    buf[:, 1:, nw:nw + 3] = words[index]
+    buf[:, 1:, -1] = states[np.concatenate(state).reshape(K, n_joints)]
+    raw = buf.view(np.uint8).reshape(-1)
+    text: bytes = raw[raw != 0].tobytes()
+    return text
