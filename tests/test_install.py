@@ -154,21 +154,23 @@ def test_enabled(installed: Installed) -> None:
     etc = installed.root / "etc/systemd/system"
     assert (etc / "multi-user.target.wants/edge.target").is_symlink()
     wants = etc / "edge.target.wants"
-    assert sorted(p.name for p in wants.iterdir()) == ["edge.service"]  # the default layout
-    assert (wants / "edge.service").readlink() == Path("/etc/systemd/system/edge.service")
+    layout = ["edge-broker.service", "edge-correct.service"]  # the default: two services
+    assert sorted(p.name for p in wants.iterdir()) == layout
+    for unit in layout:
+        assert (wants / unit).readlink() == Path("/etc/systemd/system") / unit
 
 
-def test_split_layout_and_back(tmp_path: Path) -> None:
-    """--split enables the two services instead of edge.service; installing again without it
+def test_one_process_layout_and_back(tmp_path: Path) -> None:
+    """--one enables edge.service instead of the two services; installing again without it
     goes back: never both layouts in edge.target at once."""
     if shutil.which("systemctl") is None:
         pytest.skip("no systemctl")
     wants = tmp_path / "etc/systemd/system/edge.target.wants"
-    _install(tmp_path, "--split")
+    _install(tmp_path, "--one")
+    assert sorted(p.name for p in wants.iterdir()) == ["edge.service"]
+    _install(tmp_path)
     assert sorted(p.name for p in wants.iterdir()) == ["edge-broker.service",
                                                        "edge-correct.service"]
-    _install(tmp_path)
-    assert sorted(p.name for p in wants.iterdir()) == ["edge.service"]
 
 
 def test_user_created_once_and_only_where_there_is_a_passwd(installed: Installed) -> None:
