@@ -52,6 +52,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,6 +208,12 @@ def _state_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     os.environ["XDG_STATE_HOME"] = str(state)
     os.environ.pop("STATE_DIRECTORY", None)
     system = [p for p in SYSTEM_PATHS if not p.exists()]
+    left = Path("/var/lib/edge/credentials")
+    if left.exists():  # a client or daemon without a login of its own falls back to these
+        warnings.warn(f"{left} exists (left by edge run as root without STATE_DIRECTORY, or an "
+                      "installed appliance): daemons the tests start may log in with its "
+                      "accounts and be refused; remove /var/lib/edge on a test machine",
+                      stacklevel=1)
     yield state
     for k, v in saved.items():
         if v is None:
