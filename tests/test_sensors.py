@@ -265,9 +265,12 @@ def test_kinect_publisher_thins_to_rate(secure: Secured,
     ts = [frame.parse(p).t for _, p in drain(sub, 1.0, "skeleton/raw/k1")]
     assert stats.thinned > 0 and len(ts) == stats.sent
     # an absolute schedule: 10 a second on the sensor clock, a late frame (polling can miss
-    # one) does not shift the ones after it
-    assert np.diff(ts).min() > 0.05 and np.median(np.diff(ts)) == pytest.approx(0.1, abs=0.005)
-    assert (ts[-1] - ts[0]) / (len(ts) - 1) == pytest.approx(0.1, rel=0.05)
+    # one) does not shift the ones after it. The replay runs on the wall clock, so on a loaded
+    # machine a poll may come a frame late (0.106 s median seen in one CI run): the bounds
+    # still tell 10 Hz from no thinning (0.033), every other frame (0.067) or a schedule that
+    # slips a frame at every step (0.133)
+    assert np.diff(ts).min() > 0.05 and np.median(np.diff(ts)) == pytest.approx(0.1, abs=0.015)
+    assert (ts[-1] - ts[0]) / (len(ts) - 1) == pytest.approx(0.1, rel=0.1)
 
 
 def test_wrong_password_is_an_error_not_a_retry_loop(
