@@ -119,8 +119,8 @@ class Tracker:
         states to show (a joint the gate refused is shown as estimated)."""
         bank = self.bank
         r2, own, seen = self._noise(rows, state)
-        if self.edge and JUMP > 0:
-            self._jumped(rows, z, state, r2, t)
+        if self.edge:
+            self._jumped(rows, z, seen, r2, t)
         new = self.fresh[rows]
         if np.count_nonzero(new):
             new = new.copy()  # a body just appeared, or the clock jumped
@@ -156,7 +156,7 @@ class Tracker:
         out[old] = part
         return out
 
-    def _jumped(self, rows: Rows, z: Array, state: npt.NDArray[np.int8], r2: Array,
+    def _jumped(self, rows: Rows, z: Array, seen: npt.NDArray[np.bool_], r2: Array,
                 t: float) -> None:
         """Start again, from this frame, the bodies the sensor has put somewhere else as a
         whole: most of their seen joints (T or F, at least ``JUMP_MIN``) are more than ``JUMP``
@@ -165,8 +165,8 @@ class Tracker:
         speed limit made for one glitching joint would then show the body dragged between the
         places, and a velocity learned from the jump would carry it past both. The restarted
         filter takes the frame at its word (its own noise, velocity σ 0.1 m/s), and the
-        pipeline shows it there at once (``restarted``)."""
-        seen = (state == T) | (state == F)
+        pipeline shows it there at once (``restarted``). ``seen`` (K,J): T or F, from
+        ``_noise``."""
         n = np.count_nonzero(seen, axis=1)
         cand = (n >= JUMP_MIN) & ~self.fresh[rows]
         if not np.count_nonzero(cand):
@@ -181,7 +181,7 @@ class Tracker:
             bank.start(r, z[jump], r2[jump], JUMP_VEL)
             self.tf[r] = t
             self.blend_x[r] = 0.0
-            self.restarted = np.union1d(self.restarted, r)
+            self.restarted = r  # read and cleared by the pipeline after each update
 
     def _filter(self, rows: Rows, z: Array, r2: Array, part: npt.NDArray[np.int8], dt: Array,
                 t: float, arrival: float, offset: float, own: Array, seen: npt.NDArray[np.bool_]
