@@ -98,10 +98,6 @@ class LocalClient:
     def __init__(self, embedded: Any) -> None:
         self.embedded = embedded
 
-    def wants(self, topic: str) -> bool:
-        """Whether any subscriber would get a message on ``topic`` (the broker's own table)."""
-        return bool(self.embedded.wanted(topic))
-
     def publish(self, topic: str, payload: bytes | str, qos: int = 0, retain: bool = False
                 ) -> _Published:
         data = payload.encode() if isinstance(payload, str) else bytes(payload)
@@ -127,6 +123,7 @@ class LocalDaemon:
     def __init__(self, cfg: config.Config, path: Path | None, running: Running) -> None:
         self.d = daemon.Daemon(cfg, path)
         self.d.client = LocalClient(running.embedded)  # type: ignore[assignment]
+        self.d.wants = running.embedded.wanted  # the broker's own subscription table
         dc = cfg.daemon
         self.raw = f"{dc.raw_prefix}/+"
         self.own = (daemon.CONTROL_TOPIC, daemon.BROKER_TOPIC)

@@ -115,7 +115,8 @@ class Daemon:
         self.broker: dict[str, Any] = {}  # the newest edge/broker document
         self.fused = (fusion.Fused(cfg, self.started, fusion.state_path())
                       if cfg.fusion.enabled else None)
-        self.wants: Callable[[str], bool] | None = None  # whether a topic has subscribers
+        # whether a topic has subscribers, where the broker can tell (set by edge.appliance)
+        self.wants: Callable[[str], bool] | None = None
 
     # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -421,8 +422,7 @@ class Daemon:
         topic = f"{rc.prefix}/{name}"
         # in the broker's process (edge run), its subscriptions: amqtt's own table, or
         # Mosquitto's log (edge.broker.interest); elsewhere nobody can tell, so always
-        wants = self.wants or getattr(self.client, "wants", None)
-        if rc.on_demand and wants is not None and not wants(topic):
+        if rc.on_demand and self.wants is not None and not self.wants(topic):
             s.rigger = None  # nobody reads it: no solve; a new reader's first frame starts afresh
             return
         if s.rigger is None:
