@@ -34,6 +34,21 @@ Array = npt.NDArray[np.float64]
 
 LOOSE = 1e6  # σ_b (m) of a bone not held (no length learned yet)
 
+try:  # the gufunc np.linalg.solve calls for one right-hand side per matrix, without its
+    # checks and wrapping: half the cost of a (6,24,24) solve. M here is symmetric positive
+    # definite (Σ > 0 on its diagonal), so the check for a singular matrix is never needed.
+    from numpy.linalg._umath_linalg import solve1 as _solve1
+
+    def _solve(M: Array, r: Array) -> Array:
+        """x with M x = r, for stacks M (K,B,B) and r (K,B)."""
+        x: Array = _solve1(M, r, signature="dd->d")
+        return x
+except ImportError:  # pragma: no cover - a numpy without it
+    def _solve(M: Array, r: Array) -> Array:
+        """x with M x = r, for stacks M (K,B,B) and r (K,B)."""
+        x: Array = np.linalg.solve(M, r[..., None])[..., 0]
+        return x
+
 
 @cache
 def _incidence(tb: Tables) -> Array:
@@ -45,6 +60,14 @@ def _incidence(tb: Tables) -> Array:
     return n
 
 
+@cache
+def _pairs(tb: Tables) -> Array:
+    """(J, B·B) N W Nᵀ as a linear map of the joint variances: entry (b,b′) of N W Nᵀ is
+    Σ_j N[b,j] N[b′,j] w_j, so ``w @ _pairs(tb)`` gives all of them in one product."""
+    inc = _incidence(tb)
+    return (inc.T[:, :, None] * inc.T[:, None, :]).reshape(len(inc.T), -1)
+
+
 def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
                 cap: Array | None = None, iters: int = 2) -> Array:
     """Positions (K,J,3) moved so each bone comes near its length ``L`` (K,B), m.
@@ -53,17 +76,18 @@ def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
     ``cap`` (K,J) the most each joint may move, m (None: unbounded). ``iters`` Gauss–Newton
     steps (the constraint is linearised around the current bones)."""
     inc = _incidence(tb)
-    nwn = np.matmul(inc * w[:, None, :], inc.T)  # N W Nᵀ (K,B,B)
     B = tb.n_bones
+    nwn = np.matmul(w, _pairs(tb)).reshape(len(w), B, B)  # N W Nᵀ (K,B,B)
+    stiff = sigma * sigma
     out = pos
     for _ in range(iters):
         bones = out[:, tb.child_sel] - np.take(out, tb.parent, axis=1)
         ln = np.sqrt(smooth.dot(bones, bones))
         u = bones / np.maximum(ln, 1e-9)[..., None]
         M = nwn * np.matmul(u, np.swapaxes(u, -1, -2))  # (N W Nᵀ) ⊙ (U Uᵀ)
-        M.reshape(len(M), B * B)[:, ::B + 1] += sigma * sigma  # the diagonal, as a view
-        lam = np.linalg.solve(M, (ln - L)[..., None])  # (A W Aᵀ + Σ) λ = ℓ − L
-        delta = -w[..., None] * np.matmul(inc.T, lam * u)  # δ = −W Aᵀ λ
+        M.reshape(len(M), B * B)[:, ::B + 1] += stiff  # the diagonal, as a view
+        lam = _solve(M, ln - L)  # (A W Aᵀ + Σ) λ = ℓ − L
+        delta = -w[..., None] * np.matmul(inc.T, lam[..., None] * u)  # δ = −W Aᵀ λ
         out = out + delta
     if cap is not None:
         d = out - pos

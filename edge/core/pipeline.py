@@ -64,6 +64,11 @@ class SensorPipeline:
         self.ids: list[str | None] = [None] * S
         self.arrived = np.zeros(S)  # newest arrival per slot (receiver clock)
         self.state = np.zeros((S, J), dtype=np.int8)
+        # what the length fit needs of each state, set with it: seen by the sensor (T or F),
+        # the floor of each joint's variance in the fit (m²), and whether any joint is unseen
+        self.seen = np.zeros((S, J), dtype=bool)
+        self.floor = np.zeros((S, J))
+        self.unseen = np.zeros(S, dtype=bool)
         self.proportions = estimate.Proportions(S, self.topo, cfg)
         self.paper = paper.PaperFit(S, self.topo, cfg)
         self.tracker = track.Tracker(S, self.topo, cfg)
@@ -81,6 +86,7 @@ class SensorPipeline:
             self.pending_lost += [i for i in self.ids if i is not None]
             self._allocate()
         self.edge = cfg.method == "edge"
+        self._states(slice(None), self.state)  # the noise floors may have changed
         self.proportions.configure(cfg)
         self.paper.configure(cfg)
         self.tracker.configure(cfg)
@@ -182,37 +188,48 @@ class SensorPipeline:
             self.tracker.bank.x[rows[broken]] = 0.0
             self.tracker.bank.v[rows[broken]] = 0.0
         self.state[rows] = out
+        self._states(rows, out)
         self.arrived[rows] = arrival
+
+    def _states(self, rows: smooth.Rows, st: npt.NDArray[np.int8]) -> None:
+        """Derive from the states ``st`` (K,J) of slots ``rows`` what the length fit needs."""
+        seen = (st == T) | (st == F)
+        self.seen[rows] = seen
+        cfg = self.cfg
+        self.floor[rows] = np.where(seen, 0.0, np.where(st == I, cfg.noise_inferred**2,
+                                                        cfg.noise_estimated**2))
+        self.unseen[rows] = ~seen.all(axis=1)
 
     # -- output --------------------------------------------------------------------------
     def _fit(self, rows: smooth.Rows, pos: Array, step: Array, now: float) -> Array:
         """Hold the bones at their learned lengths, moving each joint by its uncertainty
         (``step``: the prediction step of ``pos``, for its variance)."""
         cfg = self.cfg
-        st = self.state[rows]
-        tracked = (st == T) | (st == F)  # T or F: the sensor saw it
-        if cfg.bone_fit <= 0.0 and np.count_nonzero(tracked) == tracked.size:
+        tracked = self.seen[rows]  # T or F: the sensor saw it
+        # a body whose every joint is tracked, with bone_fit 0, has cap 0 everywhere: its
+        # correction is exactly zero, so only the others go through the fit
+        need = self.unseen[rows] | (cfg.bone_fit > 0.0)
+        if not need.any():
             left = self.fit_x[rows]
             if np.abs(left).max() < 1e-4:  # nothing the fit may move, nothing left to settle
                 if np.count_nonzero(left):
                     self.fit_x[rows] = 0.0
                 return pos
-        var = self.tracker.variance(rows, step)
-        w = np.where(tracked, var, np.maximum(var, cfg.noise_estimated**2))
-        w = np.where(st == I, np.maximum(var, cfg.noise_inferred**2), w)
-        cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
+        # each joint's variance: its filter's, at least noise_estimated² (noise_inferred² for
+        # an inferred one) where the sensor did not track it
+        w = np.maximum(self.tracker.variance(rows, step), self.floor[rows])
+        if cfg.bone_fit > 0.0:
+            cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
+        else:
+            cap = np.where(tracked, 0.0, np.inf)
         L, sigma = self.proportions.held(rows)
-        # a body whose every joint is tracked, with bone_fit 0, has cap 0 everywhere: its
-        # correction is exactly zero, so only the others go through the fit
-        need = (np.count_nonzero(tracked, axis=1) < tracked.shape[1]) | (cfg.bone_fit > 0.0)
-        if np.count_nonzero(need) == len(need):
+        if need.all():
             delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
         else:
             delta = np.zeros_like(pos)
-            if np.count_nonzero(need):
-                k = np.flatnonzero(need)
-                delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables,
-                                           cap[k]) - pos[k]
+            k = np.flatnonzero(need)
+            delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables,
+                                       cap[k]) - pos[k]
         # the correction of a joint the sensor did not track moves with the states around it
         # (a neighbour tracked, then inferred, takes its share, then not): it follows the fit
         # with time constant FIT_TAU instead of jumping
