@@ -8,7 +8,8 @@ same frames. State is held per body *slot* (up to ``max_bodies``) in arrays, and
 runs over all the bodies of a frame at once, as (K,J,3) arrays:
 
     push:  correct (estimate.Proportions, or paper.PaperFit)  →  track.Tracker.update
-    tick:  track.Tracker.pose (predict to display time)  →  fit.fit_lengths  →  speed limit
+           →  fit.fit_lengths (the length correction, solved once per raw frame)
+    tick:  track.Tracker.pose (predict to display time)  →  + length correction  →  speed limit
 
 Two methods share the slots, the Kalman bank and the output:
 
@@ -41,6 +42,14 @@ Array = npt.NDArray[np.float64]
 CLOCK_JUMP = 2.0  # s: a sensor clock stepping further than this resets the filters
 FAR = 100.0  # m: a coordinate beyond this is not a measurement
 FIT_TAU = 0.05  # s: the length fit's correction is followed with this time constant
+# s: with bone_fit 0 the length fit moves only joints the sensor did not track, whose
+# correction changes slowly; it is solved once per raw frame, on the pose predicted this far
+# past the frame's capture (where the ticks showing it are, on average, plus the display lead),
+# and the ticks until the next frame add that correction. Solving it at every 60 Hz tick costs
+# twice as much and is no more accurate: on the withheld-frame judge (13 real recordings, 15 and
+# 20 Hz) and the simulator family, 0.025–0.055 s all match or beat it (docs/quality.md). With
+# bone_fit > 0 it moves tracked joints too, which move between frames: it is solved every tick.
+FIT_AHEAD = 0.05
 
 
 class SensorPipeline:
@@ -76,6 +85,7 @@ class SensorPipeline:
         self.shown_t = np.full(S, -np.inf)
         self.fit_x = np.zeros((S, J, 3))  # the length fit's correction, followed smoothly
         self.fit_t = np.full(S, -np.inf)
+        self.fit_d = np.zeros((S, J, 3))
 
     def configure(self, cfg: config.Pipeline) -> None:
         """Apply new parameters live; state survives unless the slot or window size changed."""
@@ -190,6 +200,9 @@ class SensorPipeline:
         self.state[rows] = out
         self._states(rows, out)
         self.arrived[rows] = arrival
+        if self.edge and self.cfg.bone_fit <= 0.0:
+            pos, step, _ = self.tracker.pose(rows, t + FIT_AHEAD, arrival)
+            self.fit_d[rows] = self._solve(rows, pos, step)
 
     def _states(self, rows: smooth.Rows, st: npt.NDArray[np.int8]) -> None:
         """Derive from the states ``st`` (K,J) of slots ``rows`` what the length fit needs."""
@@ -201,20 +214,17 @@ class SensorPipeline:
         self.unseen[rows] = ~seen.all(axis=1)
 
     # -- output --------------------------------------------------------------------------
-    def _fit(self, rows: smooth.Rows, pos: Array, step: Array, now: float) -> Array:
-        """Hold the bones at their learned lengths, moving each joint by its uncertainty
-        (``step``: the prediction step of ``pos``, for its variance)."""
+    def _solve(self, rows: smooth.Rows, pos: Array, step: Array) -> Array:
+        """The correction (K,J,3) m that holds the bones of ``pos`` at their learned lengths,
+        moving each joint by its uncertainty (``step``: the prediction step of ``pos``, for its
+        variance); zero for a body the fit may not move."""
         cfg = self.cfg
         tracked = self.seen[rows]  # T or F: the sensor saw it
         # a body whose every joint is tracked, with bone_fit 0, has cap 0 everywhere: its
         # correction is exactly zero, so only the others go through the fit
         need = self.unseen[rows] | (cfg.bone_fit > 0.0)
         if not need.any():
-            left = self.fit_x[rows]
-            if np.abs(left).max() < 1e-4:  # nothing the fit may move, nothing left to settle
-                if np.count_nonzero(left):
-                    self.fit_x[rows] = 0.0
-                return pos
+            return np.zeros_like(pos)
         # each joint's variance: its filter's, at least noise_estimated² (noise_inferred² for
         # an inferred one) where the sensor did not track it
         w = np.maximum(self.tracker.variance(rows, step), self.floor[rows])
@@ -224,12 +234,23 @@ class SensorPipeline:
             cap = np.where(tracked, 0.0, np.inf)
         L, sigma = self.proportions.held(rows)
         if need.all():
-            delta = fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
-        else:
-            delta = np.zeros_like(pos)
-            k = np.flatnonzero(need)
-            delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables,
-                                       cap[k]) - pos[k]
+            return fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+        delta = np.zeros_like(pos)
+        k = np.flatnonzero(need)
+        delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables, cap[k]) - pos[k]
+        return delta
+
+    def _fit(self, rows: smooth.Rows, pos: Array, step: Array, now: float) -> Array:
+        """``pos`` (``step``: its prediction step) with its length correction: that of the
+        newest raw frame with bone_fit 0, else solved now (``_solve``)."""
+        every_tick = self.cfg.bone_fit > 0.0
+        if not (every_tick or self.unseen[rows].any()):
+            left = self.fit_x[rows]
+            if np.abs(left).max() < 1e-4:  # nothing the fit may move, nothing left to settle
+                if np.count_nonzero(left):
+                    self.fit_x[rows] = 0.0
+                return pos
+        delta = self._solve(rows, pos, step) if every_tick else self.fit_d[rows]
         # the correction of a joint the sensor did not track moves with the states around it
         # (a neighbour tracked, then inferred, takes its share, then not): it follows the fit
         # with time constant FIT_TAU instead of jumping
@@ -239,7 +260,7 @@ class SensorPipeline:
         self.fit_x[rows] = follow
         self.fit_t[rows] = now
         # a tracked joint (moved only when bone_fit allows) takes its correction at once
-        return pos + np.where(tracked[..., None], delta, follow)
+        return pos + np.where(self.seen[rows][..., None], delta, follow)
 
     def _limit(self, rows: smooth.Rows, pos: Array, now: float) -> Array:
         """Show no joint moving faster than ``max_speed``: a larger step since the last tick
