@@ -165,7 +165,7 @@ class Rig:
 
     enabled: bool = _f(True, "publish <prefix>/<sensor> for every corrected stream")
     on_demand: bool = _f(True, "solve it only while someone subscribes, where edge can tell "
-                         "(edge run: the broker's subscriptions); false: every frame")
+                         "(edge's broker: its subscriptions); false: every frame")
     prefix: str = _f("skeleton/rig", "rig frames go out on <prefix>/<sensor>")
     max_twist_speed: float = _f(20.0, "no bone twists faster than this about its own axis, "
                                 "rad/s (no flips)", 0.1, 1000.0)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import paho.mqtt.client as paho
 
-from edge import FORMAT, __version__, accounts, config, fusion, mqtt, service
+from edge import FORMAT, __version__, accounts, config, fusion, mqtt, service, users
 from edge.core import frame, rig, rigframe, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
@@ -117,6 +117,8 @@ class Daemon:
                       if cfg.fusion.enabled else None)
         # whether a topic has subscribers, where the broker can tell (set by edge.appliance)
         self.wants: Callable[[str], bool] | None = None
+        self.reported: tuple[str, ...] | None = None  # the filters edge/broker lists
+        self._wanted_cache: dict[str, tuple[tuple[str, ...], bool]] = {}
 
     # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -216,6 +218,25 @@ class Daemon:
         except ValueError:
             return
         self.broker = report if isinstance(report, dict) else {}
+        filters = self.broker.get("filters")
+        self.reported = (tuple(filters) if isinstance(filters, list)
+                         and all(isinstance(f, str) for f in filters) else None)
+
+    def wanted(self, topic: str) -> bool:
+        """Whether anyone subscribes to ``topic``: in the broker's process (edge run) its own
+        table or Mosquitto's log (``wants``); beside edge's broker in another process (the
+        image's two services), the filters its ``edge/broker`` report lists (at most a second
+        old); True when neither can tell (another broker)."""
+        if self.wants is not None:
+            return self.wants(topic)
+        filters = self.reported
+        if filters is None:
+            return True
+        hit = self._wanted_cache.get(topic)
+        if hit is None or hit[0] is not filters:
+            hit = self._wanted_cache[topic] = (filters,
+                                               any(users.matches(f, topic) for f in filters))
+        return hit[1]
 
     # -- control -------------------------------------------------------------------------
     def _control(self, payload: bytes | bytearray) -> None:
@@ -319,7 +340,8 @@ class Daemon:
         sensors = {
             name: {"bodies": s.pipe.active, "in_hz": round(s.rates[0], 2),
                    "out_hz": round(s.rates[1], 2), "frames_in": s.frames_in,
-                   "frames_out": s.frames_out, "topology": s.pipe.topo.name}
+                   "frames_out": s.frames_out, "topology": s.pipe.topo.name,
+                   "rig": s.rigger is not None}
             for name, s in sorted(self.sensors.items())
         }
         return {
@@ -420,9 +442,7 @@ class Daemon:
         if not rc.enabled:
             return
         topic = f"{rc.prefix}/{name}"
-        # in the broker's process (edge run), its subscriptions: amqtt's own table, or
-        # Mosquitto's log (edge.broker.interest); elsewhere nobody can tell, so always
-        if rc.on_demand and self.wants is not None and not self.wants(topic):
+        if rc.on_demand and not self.wanted(topic):
             s.rigger = None  # nobody reads it: no solve; a new reader's first frame starts afresh
             return
         if s.rigger is None:

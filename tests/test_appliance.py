@@ -146,6 +146,45 @@ def _rig_flow(port: int, log: Path) -> None:
         sensor_client.disconnect()
 
 
+def _rig_on_demand_flow(port: int, log: Path) -> None:
+    """With the daemon in a process of its own, the rig is solved only while someone reads it:
+    it learns who subscribes from the broker's edge/broker report (its ``filters``), so
+    ``edge/status`` says ``rig`` false, then true once a reader subscribes (and rig frames come),
+    then false again once it unsubscribes."""
+    reader = PahoClient("127.0.0.1", port)
+    sensor_client = mqtt.client(config.Mqtt(host="127.0.0.1", port=port, username="k1",
+                                            password=PASSWORD), "test-rig-demand")
+    sensor_client.connect("127.0.0.1", port)
+    sensor_client.loop_start()
+    rig_said: list[bool] = []
+    rigs = [0]
+
+    def seen(msg: paho.MQTTMessage) -> bool:
+        if msg.topic == "edge/status":
+            k1 = json.loads(msg.payload).get("sensors", {}).get("k1")
+            if k1 and k1["frames_out"] > 0:
+                rig_said.append(bool(k1["rig"]))
+        elif msg.topic == "skeleton/rig/k1":
+            rigs[0] += 1
+        return bool(rig_said) and rig_said[-1] == want and (rigs[0] >= 5 or not want)
+
+    try:
+        reader.subscribe("edge/status")
+        for want, step in ((False, None), (True, "subscribe"), (False, "unsubscribe")):
+            if step == "subscribe":
+                reader.subscribe("skeleton/rig/+")
+            elif step == "unsubscribe":
+                reader.client.unsubscribe("skeleton/rig/+")
+            rig_said.clear()
+            _pump(sensor_client, reader, seen)
+            assert rig_said and rig_said[-1] == want, (step, rig_said, log.read_text()[-2000:])
+        assert rigs[0] >= 5
+    finally:
+        reader.close()
+        sensor_client.loop_stop()
+        sensor_client.disconnect()
+
+
 def _stops(proc: subprocess.Popen[bytes], log: Path) -> None:
     proc.send_signal(signal.SIGTERM)
     try:
@@ -201,6 +240,7 @@ def test_run_separate_supervises_two_children(tmp_path: Path) -> None:
     proc, port, _, log = _start(tmp_path, "amqtt", "--separate")
     try:
         _corrected_flow(port, log)
+        _rig_on_demand_flow(port, log)
         assert len(_children(proc.pid)) == 2
         # the process that stays is the lean supervisor: no click, numpy, paho or amqtt
         assert b"edge.supervise" in Path(f"/proc/{proc.pid}/cmdline").read_bytes()

@@ -667,6 +667,31 @@ def test_mosquitto_log_lines_are_counted() -> None:
         assert broker.mosquitto_breach(line) == kind
 
 
+def test_edge_broker_lists_the_filters_clients_hold(secure: Secured) -> None:
+    """What a daemon in another process needs to solve the rig only for readers: the filters
+    held now, a reader's filter listed once it subscribes and gone once it leaves."""
+    admin = secure.client("root")
+    admin.subscribe("edge/broker")
+    reader = secure.client()
+    assert reader.subscribe("skeleton/rig/+") == [0]
+    admin.wait_for("edge/broker", 12.0,
+                   lambda p: "skeleton/rig/+" in (json.loads(p)["filters"] or ()))
+    reader.close()
+    doc = json.loads(admin.wait_for("edge/broker", 12.0, lambda p: "skeleton/rig/+" not in (
+        json.loads(p)["filters"] or ("skeleton/rig/+",))))
+    assert "edge/broker" in doc["filters"]  # the admin's own, still held
+
+
+def test_edge_broker_filters_are_null_when_too_many() -> None:
+    from edge.broker import common
+
+    access = users.Access(None, True)
+    many = tuple(f"t/{i}" for i in range(common.MAX_FILTERS + 1))
+    assert common.report("amqtt", 1, {}, access, 0.0, many)["filters"] is None
+    assert common.report("amqtt", 1, {}, access, 0.0, many[:3])["filters"] == list(many[:3])
+    assert common.report("mosquitto", 1, {}, access, 0.0)["filters"] is None
+
+
 def test_token_bucket() -> None:
     b = limits.TokenBucket(rate=10.0, burst=3, now=0.0)
     assert [b.take(0.0) for _ in range(3)] == [0.0, 0.0, 0.0]

@@ -367,15 +367,17 @@ class _GuardedBroker(_AmqttBroker):  # type: ignore[misc]
         await self.internal_message_broadcast(topic, payload)
 
     async def reporter(self) -> None:
-        """Publish the counters when they change (checked every second) and every 10 s."""
-        last: tuple[int, dict[str, int]] | None = None
+        """Publish the counters and the filters held when they change (checked every second)
+        and every 10 s."""
+        last: tuple[int, dict[str, int], tuple[str, ...]] | None = None
         due = 0.0
         while True:
             now = time.monotonic()
-            state = (self.clients, self.breaches.snapshot())
+            filters = tuple(sorted(f for f, holders in self._subscriptions.items() if holders))
+            state = (self.clients, self.breaches.snapshot(), filters)
             if state != last or now >= due:
                 last, due = state, now + REPORT_EVERY
-                doc = report("amqtt", state[0], state[1], self.access, self.started)
+                doc = report("amqtt", state[0], state[1], self.access, self.started, filters)
                 await self._publish(REPORT_TOPIC, json.dumps(doc).encode())
                 await self._publish(SYS_CLIENTS, str(state[0]).encode())
             await asyncio.sleep(REPORT_CHECK)

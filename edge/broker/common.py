@@ -19,6 +19,7 @@ REPORT_TOPIC = "edge/broker"  # retained JSON: clients, breaches (docs/topics.md
 SYS_CLIENTS = "$SYS/broker/clients/connected"
 REPORT_CHECK = 1.0  # s: edge/broker is republished this soon after a count changes…
 REPORT_EVERY = 10.0  # s: …and at least this often
+MAX_FILTERS = 256  # edge/broker lists the filters clients hold when there are at most this many
 
 def _bind(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
@@ -34,12 +35,17 @@ def check_tls(b: config.Broker) -> None:
         raise ConfigError(f"broker.tls_port = {b.tls_port}: already broker.port or ws_port")
 
 def report(backend: str, clients: int, breaches: dict[str, int], access: users.Access,
-           started: float) -> dict[str, Any]:
-    """The ``edge/broker`` document (docs/topics.md)."""
+           started: float, filters: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """The ``edge/broker`` document (docs/topics.md). ``filters``: the distinct topic filters
+    the clients hold now, so that a daemon in another process solves work (the rig) only
+    while someone reads it; None (sent as null) when the broker cannot tell, or there are more
+    than ``MAX_FILTERS``."""
+    if filters is not None and len(filters) > MAX_FILTERS:
+        filters = None
     return {"backend": backend, "version": __version__, "clients": clients,
             "accounts": not access.open, "anonymous": access.open or access.allow_anonymous,
-            "breaches": breaches, "uptime": round(time.monotonic() - started, 1),
-            "time": round(time.time(), 3)}
+            "breaches": breaches, "filters": None if filters is None else list(filters),
+            "uptime": round(time.monotonic() - started, 1), "time": round(time.time(), 3)}
 
 @dataclass
 class Running:

@@ -269,9 +269,11 @@ async def _listen_sys(reader: asyncio.StreamReader, seen: list[int]) -> None:
 
 
 async def _mosquitto_reporter(host: str, port: int, login: tuple[str, str] | None,
-                              access: users.Access, breaches: limits.Breaches) -> None:
+                              access: users.Access, breaches: limits.Breaches,
+                              interest: Interest) -> None:
     """A client of the Mosquitto child that publishes ``edge/broker`` (retained), with the
-    client count from ``$SYS`` (less itself); reconnects until cancelled."""
+    client count from ``$SYS`` (less itself) and the filters clients hold (from its log);
+    reconnects until cancelled."""
     started = time.monotonic()
     while True:
         seen: list[int] = []
@@ -292,15 +294,16 @@ async def _mosquitto_reporter(host: str, port: int, login: tuple[str, str] | Non
 
             listener = asyncio.create_task(_listen_sys(reader, seen),
                                            name="edge-broker-reporter-read")
-            last: tuple[int, dict[str, int]] | None = None
+            last: tuple[int, dict[str, int], tuple[str, ...] | None] | None = None
             due = ping = 0.0
             try:
                 while not listener.done():
                     now = time.monotonic()
-                    state = (max(0, seen[0] - 1) if seen else 0, breaches.snapshot())
+                    filters = None if interest.unsure else interest.filters
+                    state = (max(0, seen[0] - 1) if seen else 0, breaches.snapshot(), filters)
                     if state != last or now >= due:
                         last, due = state, now + REPORT_EVERY
-                        doc = report("mosquitto", state[0], state[1], access, started)
+                        doc = report("mosquitto", state[0], state[1], access, started, filters)
                         writer.write(wire.publish(REPORT_TOPIC, json.dumps(doc).encode(),
                                                   retain=True))
                     if now >= ping:
@@ -374,7 +377,8 @@ async def _mosquitto(b: config.Broker) -> AsyncIterator[Running]:
         await _until_listening(running.local_host, [p for p in (b.port, b.ws_port) if p],
                                exited, READY_TIMEOUT)
         reporter = asyncio.create_task(
-            _mosquitto_reporter(running.local_host, b.port, login, access, breaches),
+            _mosquitto_reporter(running.local_host, b.port, login, access, breaches,
+                                interest),
             name="edge-broker-report")
         reporter.add_done_callback(_log_crash)
         yield running

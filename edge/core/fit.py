@@ -46,8 +46,8 @@ try:  # the gufunc np.linalg.solve calls for one right-hand side per matrix, wit
 except ImportError:  # pragma: no cover - a numpy without it
     def _solve(M: Array, r: Array) -> Array:
         """x with M x = r, for stacks M (K,B,B) and r (K,B)."""
-        x: Array = np.linalg.solve(M, r[..., None])[..., 0]
-        return x
+        x = np.linalg.solve(M, r[..., None])[..., 0]
+        return np.asarray(x, dtype=np.float64)
 
 
 @cache
