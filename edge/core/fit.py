@@ -31,6 +31,7 @@ from edge.core import smooth
 from edge.core.correct import Tables
 
 Array = npt.NDArray[np.float64]
+Mask = npt.NDArray[np.bool_]
 
 LOOSE = 1e6  # σ_b (m) of a bone not held (no length learned yet)
 
@@ -69,11 +70,12 @@ def _pairs(tb: Tables) -> Array:
 
 
 def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
-                cap: Array | None = None, iters: int = 2) -> Array:
+                cap: Array | None = None, iters: int = 2, pinned: Mask | None = None) -> Array:
     """Positions (K,J,3) moved so each bone comes near its length ``L`` (K,B), m.
 
     ``w`` (K,J) joint variances m², ``sigma`` (K,B) length tolerances m (``LOOSE``: free),
-    ``cap`` (K,J) the most each joint may move, m (None: unbounded). ``iters`` Gauss–Newton
+    ``cap`` (K,J) the most each joint may move, m (None: unbounded); ``pinned`` (K,J) joints
+    that keep their place whatever the fit (``cap`` 0, in one step). ``iters`` Gauss–Newton
     steps (the constraint is linearised around the current bones)."""
     inc = _incidence(tb)
     B = tb.n_bones
@@ -87,8 +89,9 @@ def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
         M = nwn * np.matmul(u, np.swapaxes(u, -1, -2))  # (N W Nᵀ) ⊙ (U Uᵀ)
         M.reshape(len(M), B * B)[:, ::B + 1] += stiff  # the diagonal, as a view
         lam = _solve(M, ln - L)  # (A W Aᵀ + Σ) λ = ℓ − L
-        delta = -w[..., None] * np.matmul(inc.T, lam[..., None] * u)  # δ = −W Aᵀ λ
-        out = out + delta
+        out = out - w[..., None] * np.matmul(inc.T, lam[..., None] * u)  # δ = −W Aᵀ λ
+    if pinned is not None:
+        out = np.where(pinned[..., None], pos, out)
     if cap is not None:
         d = out - pos
         n = np.sqrt(smooth.dot(d, d))

@@ -228,16 +228,18 @@ class SensorPipeline:
         # each joint's variance: its filter's, at least noise_estimated² (noise_inferred² for
         # an inferred one) where the sensor did not track it
         w = np.maximum(self.tracker.variance(rows, step), self.floor[rows])
-        if cfg.bone_fit > 0.0:
-            cap = np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
-        else:
-            cap = np.where(tracked, 0.0, np.inf)
+        # a tracked joint moves by at most bone_fit × its noise; with bone_fit 0, not at all
+        cap = (np.where(tracked, cfg.bone_fit * self.tracker.sigma(rows), np.inf)
+               if cfg.bone_fit > 0.0 else None)
+        pinned = None if cap is not None else tracked
         L, sigma = self.proportions.held(rows)
         if need.all():
-            return fit.fit_lengths(pos, w, L, sigma, self.tables, cap) - pos
+            return fit.fit_lengths(pos, w, L, sigma, self.tables, cap, pinned=pinned) - pos
         delta = np.zeros_like(pos)
         k = np.flatnonzero(need)
-        delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables, cap[k]) - pos[k]
+        delta[k] = fit.fit_lengths(pos[k], w[k], L[k], sigma[k], self.tables,
+                                   None if cap is None else cap[k],
+                                   pinned=None if pinned is None else pinned[k]) - pos[k]
         return delta
 
     def _fit(self, rows: smooth.Rows, pos: Array, step: Array, now: float) -> Array:
@@ -254,9 +256,9 @@ class SensorPipeline:
         # the correction of a joint the sensor did not track moves with the states around it
         # (a neighbour tracked, then inferred, takes its share, then not): it follows the fit
         # with time constant FIT_TAU instead of jumping
-        age = now - self.fit_t[rows]
-        keep = np.where(np.isfinite(age), np.exp(-np.maximum(age, 0.0) / FIT_TAU), 0.0)
-        follow = self.fit_x[rows] * keep[:, None, None] + delta * (1.0 - keep)[:, None, None]
+        keep = np.array([math.exp(-max(age, 0.0) / FIT_TAU) if math.isfinite(age) else 0.0
+                         for age in (now - self.fit_t[rows]).tolist()])
+        follow = delta + (self.fit_x[rows] - delta) * keep[:, None, None]  # x′ = δ + (x − δ) k
         self.fit_x[rows] = follow
         self.fit_t[rows] = now
         # a tracked joint (moved only when bone_fit allows) takes its correction at once
@@ -285,8 +287,8 @@ class SensorPipeline:
     def tick(self, now: float) -> Frame | None:
         """The corrected frame for receiver time ``now``, or None when there is nothing to send."""
         cfg, topo = self.cfg, self.topo
-        for row, body_id in enumerate(self.ids):
-            if body_id is not None and now - self.arrived[row] > cfg.timeout:
+        for body_id, arrived in zip(self.ids, self.arrived.tolist(), strict=True):
+            if body_id is not None and now - arrived > cfg.timeout:
                 self._release(body_id, announce=True)
         live = [r for r, i in enumerate(self.ids) if i is not None]
         if not live and not self.pending_lost:
@@ -303,9 +305,8 @@ class SensorPipeline:
                 pos = self._fit(rows, pos, step, now)
                 if cfg.max_speed > 0:
                     pos = self._limit(rows, pos, now)
-            state = self.state[rows]
-            bodies = [Body(self.ids[r] or "", pos[k], state[k].copy())
-                      for k, r in enumerate(live)]
+            state = self.state[rows].copy()  # each body a view of its own row of these
+            bodies = [Body(self.ids[r] or "", pos[k], state[k]) for k, r in enumerate(live)]
         # a frame carries at most frame.MAX_BODIES bodies (clients refuse more): lost ones
         # beyond that wait for the next
         room = max(MAX_BODIES - len(bodies), 0)
