@@ -146,7 +146,7 @@ class SensorPipeline:
         if len(rows) == 1:  # (1,J,3) views of the body's arrays: nothing below writes to them
             self._measure(smooth.as_rows(rows), xyz[0][None], st[0][None], frame.t, arrival)
         elif rows:
-            self._measure(smooth.as_rows(rows), np.stack(xyz), np.stack(st),
+            self._measure(smooth.as_rows(rows), np.array(xyz), np.array(st),
                           frame.t, arrival)
         return None
 
