@@ -37,7 +37,6 @@ for _letter, _code in STATE_OF.items():
 
 MAX_BODIES = 6
 MAX_BYTES = 65536
-FEW = 3  # tracked bodies from which serialize's look-up writer costs less than a format call
 
 Xyz = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
@@ -147,11 +146,6 @@ def _text(payload: bytes | bytearray | str, max_bytes: int) -> str:
 _ODD_SPACE = ("\t", "\r", "\x0b", "\x0c", "\x1c", "\x1d", "\x1e", "\x1f")
 
 
-@cache
-def _in_order(n_joints: int) -> list[int]:
-    return list(range(n_joints))
-
-
 class _UnplainError(Exception):
     """A message the one-pass parser leaves to the reference parser."""
 
@@ -169,11 +163,11 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
     """The whole message at once; ``_UnplainError`` (or KeyError, ValueError) when it is not
     plainly well-formed.
 
-    Body blocks are found by splitting on ``"\\nbody "``; each block's joint lines are split
-    once into tokens whose positions say what they are; the coordinates of all bodies are
-    converted in one call and written into one ``(bodies, J, 3)`` array whose
-    rows the bodies view. Every check of the reference parser is made.
-    """
+    Body blocks are found by splitting on ``"\\nbody "``; as ``serialize`` writes them, they are
+    read by byte positions (``_plain_bodies``); else each block's joint lines are split once
+    into tokens whose positions say what they are, and the coordinates of all bodies converted
+    in one call into one ``(bodies, J, 3)`` array whose rows the bodies view. Every check of the
+    reference parser is made."""
     if not text or not text.isascii() or any(c in text for c in _ODD_SPACE):
         raise _UnplainError
     chunks = text.split("\nbody ")
@@ -184,8 +178,10 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
     topo = topology.get_checked(extra.get("topo", "kinect_v2"))
     if len(chunks) - 1 > max_bodies:
         raise _UnplainError
+    plain = _plain_bodies(chunks[1:], topo)
+    if plain is not None:
+        return Frame(seq, t, plain, extra)
     index = topo.index
-    wire_order, in_order = list(topo.joints), _in_order(topo.n_joints)
     ids: list[str] = []
     lost: list[bool] = []
     xs: list[str] = []
@@ -213,13 +209,9 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
         if len(cells) != 6 * n + 1 or cells[5::6].count("\n") != n:
             raise _UnplainError
         del cells[-1]  # the "" after the last newline
-        names = cells[0::6]
-        if names == wire_order:  # every joint once, in wire order (what serialize writes)
-            joints = in_order
-        else:
-            joints = list(map(index.__getitem__, names))  # KeyError: an unknown joint
-            if len(set(joints)) != len(joints):
-                raise _UnplainError
+        joints = list(map(index.__getitem__, cells[0::6]))  # KeyError: an unknown joint
+        if len(set(joints)) != len(joints):
+            raise _UnplainError
         letters += cells[4::6]
         xs += cells[1::6]
         ys += cells[2::6]
@@ -241,25 +233,112 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
     n_tracked, n_joints = len(rows), topo.n_joints
     if xs and not np.isfinite(columns).all():
         raise _UnplainError
-    if all(r == _in_order(n_joints) for r in rows):  # every joint, in wire order: no scatter
-        xyz = columns.T.reshape(n_tracked, n_joints, 3)
-        state = codes.reshape(n_tracked, n_joints)
-    else:
-        xyz = np.zeros((n_tracked, n_joints, 3))
-        state = np.zeros((n_tracked, n_joints), dtype=np.int8)
-        b_of = np.repeat(np.arange(n_tracked), [len(r) for r in rows])
-        j_of = np.array([j for r in rows for j in r], dtype=np.intp)
-        xyz[b_of, j_of] = columns.T
-        state[b_of, j_of] = codes
+    xyz = np.zeros((n_tracked, n_joints, 3))
+    state = np.zeros((n_tracked, n_joints), dtype=np.int8)
+    b_of = np.repeat(np.arange(n_tracked), [len(r) for r in rows])
+    j_of = np.array([j for r in rows for j in r], dtype=np.intp)
+    xyz[b_of, j_of] = columns.T
+    state[b_of, j_of] = codes
+    return Frame(seq, t, _assemble(ids, lost, xyz, state), extra)
+
+
+def _assemble(ids: list[str], lost: list[bool], xyz: Xyz, state: States) -> tuple[Body, ...]:
+    """The bodies ``ids`` in order, the tracked ones viewing the rows of ``xyz (K,J,3)`` and
+    ``state (K,J)`` in turn."""
     bodies: list[Body] = []
     k = 0
     for body_id, gone in zip(ids, lost, strict=True):
-        if gone:
-            bodies.append(Body(body_id))
+        bodies.append(Body(body_id) if gone else Body(body_id, xyz[k], state[k]))
+        k += not gone
+    return tuple(bodies)
+
+
+def _plain_bodies(chunks: list[str], topo: topology.Topology) -> tuple[Body, ...] | None:
+    """The bodies of a message as ``serialize`` writes it, else None (``_one_pass`` goes on).
+    ``chunks`` (the text between ``"\nbody "``s) are ``<id> lost``, or ``<id>`` and its joint
+    lines; those of all tracked bodies go to ``_fixed`` in one string."""
+    if chunks and chunks[-1].endswith("\n"):
+        chunks[-1] = chunks[-1][:-1]
+    ids: list[str] = []
+    lost: list[bool] = []
+    blocks: list[str] = []
+    for chunk in chunks:
+        head, nl, block = chunk.partition("\n")
+        if nl and block and head and " " not in head:
+            blocks.append(block)
+        elif not nl and head.endswith(" lost") and head[:-5] and " " not in head[:-5]:
+            head = head[:-5]
         else:
-            bodies.append(Body(body_id, xyz[k], state[k]))
-            k += 1
-    return Frame(seq, t, tuple(bodies), extra)
+            return None
+        ids.append(head)
+        lost.append(not nl)
+    if len(set(ids)) != len(ids):
+        return None
+    if not blocks:
+        return tuple(Body(i) for i in ids)
+    arrays = _fixed("\n".join(blocks), topo.joints, len(blocks))
+    return None if arrays is None else _assemble(ids, lost, *arrays)
+
+
+# -- the fixed-layout reader ----------------------------------------------------------------
+# Joint lines as serialize writes them ("<name> [-]d.dddd [-]d.dddd [-]d.dddd <S>") have one
+# layout per joint once each " -" is made "-": the name, three 7-byte fields " d.dddd" or
+# "-d.dddd", then " <S>". The lines of all bodies are then read by their byte positions, which
+# depend only on the topology and the number of bodies.
+
+_PLAIN = bytes.maketrans(b"0123456789-", b"0000000000 ")  # digits → 0, "-" → " "
+_PLACES = np.array([0.0, 1e4, 0.0, 1e3, 1e2, 1e1, 1.0])  # "-d.dddd": each byte's place, 0.1 mm
+_ASCII_ZERO = 48 * float(_PLACES.sum())  # what the places add up to over b"0" bytes
+_SCALE = np.zeros(256)  # a field's first byte → the count of 0.1 mm in one metre, signed
+_SCALE[ord(" ")], _SCALE[ord("-")] = 1e4, -1e4
+
+
+@lru_cache(maxsize=64)
+def _layout(joints: tuple[str, ...], n_bodies: int
+            ) -> tuple[bytes, npt.NDArray[np.intp], npt.NDArray[np.intp]] | None:
+    """``n_bodies`` bodies' lines, every joint in wire order, joined as ``_PLAIN`` makes them
+    (``?`` for each state); where to read each line's three 7-byte fields (``L·3·7``, L = K·J
+    lines) then its state (``L``); where the states are. None when a name is not all letters."""
+    if not all(name.isascii() and name.isalpha() for name in joints):
+        return None
+    lines = [f"{name}{' 0.0000' * 3} ?" for name in joints] * n_bodies
+    state = np.cumsum([len(line) + 1 for line in lines]) - 2  # (L,) the byte before each "\n"
+    fields = state[:, None] - 22 + np.arange(21)  # (L, 21): the 21 bytes before " <S>"
+    return "\n".join(lines).encode("ascii"), np.concatenate([fields.ravel(), state]), state
+
+
+def _fixed(lines: str, joints: tuple[str, ...], n_bodies: int) -> tuple[Xyz, States] | None:
+    """``xyz (K,J,3)`` and ``state (K,J)`` of ``K = n_bodies`` bodies from their joint lines
+    (``lines``, joined by newlines) when each body has every joint once, in wire order, and
+    every coordinate is written ``[-]d.dddd`` after a single space (``"%.4f"`` of a value
+    under 10 m, as ``serialize`` writes it), else None.
+
+    With each " -" made "-", the lines must be ``_layout``'s once digits are 0 and signs spaces,
+    but for the states; and every "-" a sign there, from a " -" (the field's own space)."""
+    layout = _layout(joints, n_bodies)
+    if layout is None:
+        return None
+    want, where, states = layout
+    text = lines.encode("ascii")
+    packed = text.replace(b" -", b"-")
+    plain = bytearray(packed).translate(_PLAIN)
+    if len(plain) != len(want):
+        return None
+    np.frombuffer(plain, dtype=np.uint8)[states] = ord("?")
+    cells = np.frombuffer(packed, dtype=np.uint8).take(where)
+    n_lines = len(states)
+    fields = cells[:-n_lines].reshape(-1, 7)  # (3L, 7): " d.dddd" or "-d.dddd"
+    n_neg = np.count_nonzero(fields[:, 0] == ord("-"))
+    state = _STATE_CODE.take(cells[-n_lines:])
+    if (plain != want or packed.count(b"-") != n_neg or len(text) - len(packed) != n_neg
+            or state.min() < 0):
+        return None
+    # n = Σ digit·place, an exact integer count of 0.1 mm; n / ±10⁴ is correctly rounded, so
+    # it is the double nearest the decimal, as float() reads it (and -0.0 for "-0.0000")
+    xyz = fields @ _PLACES
+    xyz -= _ASCII_ZERO
+    xyz /= _SCALE.take(fields[:, 0])
+    return xyz.reshape(n_bodies, -1, 3), state.reshape(n_bodies, -1)
 
 
 def _parse_lines(text: str, max_bodies: int) -> Frame:
@@ -332,27 +411,25 @@ def _frame_format(name: str, lost: tuple[bool, ...]) -> str:
 def serialize(frame: Frame) -> bytes:
     """Encode a Frame as SKEL/1 (4 decimals: 0.1 mm). ``parse(serialize(f))`` round-trips.
 
-    Three or more tracked bodies (before any lost one, as ``SensorPipeline.tick`` orders
-    them) are written by table look-ups over all their numbers at once (``_lines``: ~1.5× as
-    fast for 6 bodies, the same for 3); fewer, or numbers those tables do not take, by one
-    ``%`` format call (``serialize_reference``). Both give exactly the text of ``"%.4f"``
-    for each coordinate.
+    Tracked bodies before any lost one (as ``SensorPipeline.tick`` orders them) are written by
+    table look-ups over all their numbers at once (``_lines``); other frames, or numbers those
+    tables do not take, by one ``%`` format call (``serialize_reference``). Both give exactly
+    the text of ``"%.4f"`` for each coordinate.
     """
     bodies = frame.bodies
-    k = 0
-    while k < len(bodies) and bodies[k].xyz is not None and bodies[k].state is not None:
-        k += 1
-    if k < FEW or any(b.xyz is not None and b.state is not None for b in bodies[k:]):
+    tracked = [b for b in bodies if b.xyz is not None and b.state is not None]
+    k = len(tracked)
+    if any(b.xyz is not None and b.state is not None for b in bodies[k:]):
         return serialize_reference(frame)
-    text = _lines(frame.topology, [b.id for b in bodies[:k]],
-                  [b.xyz for b in bodies[:k] if b.xyz is not None],
-                  [b.state for b in bodies[:k] if b.state is not None])
+    text = _lines(frame.topology, tuple(b.id for b in tracked),
+                  [b.xyz for b in tracked if b.xyz is not None],
+                  [b.state for b in tracked if b.state is not None]) if k else b""
     if text is None:
         return serialize_reference(frame)
-    head = [f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"]
-    head.extend(f"{key}={v}" for key, v in frame.extra.items())
+    head = " ".join([f"{MAGIC} seq={frame.seq} t={frame.t:.6f}",
+                     *[f"{key}={v}" for key, v in frame.extra.items()]])
     tail = "".join([f"body {b.id} lost\n" for b in bodies[k:]])
-    return b"".join(((" ".join(head) + "\n").encode("ascii"), text, tail.encode("ascii")))
+    return b"".join((head.encode("ascii"), b"\n", text, tail.encode("ascii")))
 
 
 def serialize_reference(frame: Frame) -> bytes:
@@ -373,7 +450,7 @@ def serialize_reference(frame: Frame) -> bytes:
 
 # -- the look-up writer --------------------------------------------------------------------
 # A joint line is a row of 8-byte words: its name (NUL-padded), one word per coordinate
-# (" 1.2345" or " -1.2345": every value under 10 m, with its sign, in one word), and
+# (" -1.2345", or "\0 1.2345": every value under 10 m, with its sign, in one word), and
 # " <state>\n"; each body's rows follow a row holding "body <id>\n". The NUL bytes are dropped
 # at the end. The coordinate words come from one table of every count of 0.1 mm under 10 m.
 
@@ -382,66 +459,62 @@ LIMIT = 100_000  # 0.1 mm counts the table holds: |x| < 10 m
 
 @cache
 def _tables() -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.uint64]]:
-    """(count of 0.1 mm + LIMIT·negative → its word ``" [-]d.dddd"``, state → ``" S\n"``)."""
+    """(±(n + 1) → the word of ±n counts of 0.1 mm, a negative index counting from the end;
+    state → ``" S\n"``)."""
     v = np.arange(LIMIT)
     cells = np.zeros((2, LIMIT, 8), dtype=np.uint8)
-    digits = [v // 10000, v // 1000 % 10, v // 100 % 10, v // 10 % 10, v % 10]
-    for neg in (0, 1):
-        row = cells[neg]
-        row[:, 0] = ord(" ")
-        row[:, neg] = ord("-") if neg else ord(" ")
-        row[:, neg + 1] = digits[0] + 48
-        row[:, neg + 2] = ord(".")
-        for k in range(4):
-            row[:, neg + 3 + k] = digits[k + 1] + 48
-    words = cells.reshape(-1, 8).view(np.uint64).reshape(-1)
+    cells[:, :, 1] = ord(" ")
+    cells[1, :, 0], cells[1, :, 1] = ord(" "), ord("-")
+    cells[:, :, 2], cells[:, :, 3] = v // 10000 + 48, ord(".")
+    for k in range(4):
+        cells[:, :, 4 + k] = v // 10 ** (3 - k) % 10 + 48
+    words = np.concatenate([np.zeros(1, dtype=np.uint64), cells[0].view(np.uint64)[:, 0],
+                            cells[1, ::-1].view(np.uint64)[:, 0]])
     states = np.frombuffer(b"".join(f" {c}\n".encode().ljust(8, b"\0") for c in LETTERS),
                            dtype=np.uint64)
     return words, states
 
 
 @lru_cache(maxsize=16)
-def _rows(name: str) -> tuple[npt.NDArray[np.uint64], int]:
-    """A topology's joint lines with their names filled in (J, W words), and the words of the
-    name."""
+def _rows(name: str, ids: tuple[str, ...]) -> tuple[npt.NDArray[np.uint64], int] | None:
+    """The rows of ``ids``' bodies, ``(K, J + 1, W)`` words, with the ``body <id>`` rows and
+    the joint names filled in, and the words of a name; None when an id does not fit a row."""
     joints = topology.get(name).joints
     nw = max((len(j) + 7) // 8 for j in joints)
-    tpl = np.zeros((len(joints), nw + 4), dtype=np.uint64)
+    tpl = np.zeros((len(ids), len(joints) + 1, nw + 4), dtype=np.uint64)
     for i, j in enumerate(joints):
-        tpl[i, :nw] = np.frombuffer(j.encode("ascii").ljust(8 * nw, b"\0"), dtype=np.uint64)
+        tpl[:, i + 1, :nw] = np.frombuffer(j.encode("ascii").ljust(8 * nw, b"\0"), dtype=np.uint64)
+    for k, body_id in enumerate(ids):
+        head = f"body {body_id}\n".encode("ascii")
+        if len(head) > 8 * (nw + 4) or b"\0" in head:  # (a NUL would be dropped)
+            return None
+        tpl[k, 0] = np.frombuffer(head.ljust(8 * (nw + 4), b"\0"), dtype=np.uint64)
     return tpl, nw
 
 
-def _lines(name: str, ids: list[str], xyz: list[Xyz], state: list[States]) -> bytes | None:
+def _lines(name: str, ids: tuple[str, ...], xyz: list[Xyz], state: list[States]) -> bytes | None:
     """``body <id>`` and the joint lines of each tracked body (``xyz (J,3)``, ``state (J,)``),
     or None when a number is not finite, not under 10 m in magnitude, or within 1e-5 of 0.1 mm
     of a rounding tie (then Python's formatting decides), or an id is too long for a row.
-    Otherwise ``rint(|x|·10⁴)`` is the correctly rounded count of 0.1 mm that ``"%.4f"``
-    writes (|x|·10⁴ is within 1e-11 of the exact product), and the sign is x's own, as
-    ``"%.4f"`` writes ``-0.0000``."""
-    tpl, nw = _rows(name)
-    n_joints, K = len(tpl), len(ids)
-    if any(p.shape != (n_joints, 3) for p in xyz) or any(s.shape != (n_joints,) for s in state):
+    Otherwise ``rint(x·10⁴)`` is the correctly rounded count of 0.1 mm that ``"%.4f"``
+    writes (x·10⁴ is within 1e-11 of the exact product), with x's own sign, as ``"%.4f"``
+    writes ``-0.0000``."""
+    rows = _rows(name, ids)
+    if rows is None:
         return None
-    width = 8 * tpl.shape[1]
-    heads = [f"body {i}\n".encode("ascii") for i in ids]
-    if any(len(h) > width or b"\0" in h for h in heads):  # (a NUL would be dropped)
+    tpl, nw = rows
+    x, s = np.concatenate(xyz), np.concatenate(state)
+    if x.shape != (tpl.shape[0] * (tpl.shape[1] - 1), 3) or s.shape != x.shape[:1]:
         return None
-    x = np.concatenate(xyz).reshape(K, n_joints, 3).astype(np.float64, copy=False)
-    scaled = np.abs(x) * 1e4
-    n = np.rint(scaled)  # half to even, as at a tie (which is excluded below)
-    scaled -= n
-    if not (np.abs(scaled, out=scaled).max() < 0.49999 and n.max() < LIMIT - 0.5):  # NaN: no
-        return None
-    index = n.astype(np.intp)
-    index += LIMIT * np.signbit(x)
+    c = x * 1e4
+    n = np.rint(c)  # half to even, as at a tie (which is excluded below)
+    c -= n
+    if not (np.abs(c, out=c).max() < 0.49999 and np.abs(n, out=c).max() < LIMIT - 0.5):
+        return None  # (NaN: no)
+    n += np.copysign(1.0, n)  # ±(count + 1), the sign of -0.0 too
     words, states = _tables()
-    buf = np.empty((K, n_joints + 1, tpl.shape[1]), dtype=np.uint64)
-    buf[:, 1:] = tpl
-    buf[:, 0] = np.frombuffer(b"".join([h.ljust(width, b"\0") for h in heads]),
-                              dtype=np.uint64).reshape(K, -1)
-    buf[:, 1:, nw:nw + 3] = words[index]
-    buf[:, 1:, -1] = states[np.concatenate(state).reshape(K, n_joints)]
-    raw = buf.view(np.uint8).reshape(-1)
-    text: bytes = raw[raw != 0].tobytes()
+    buf = tpl.copy()
+    buf[:, 1:, nw:nw + 3] = words.take(n.astype(np.intp)).reshape(len(ids), -1, 3)
+    buf[:, 1:, -1] = states.take(s).reshape(len(ids), -1)
+    text: bytes = buf.tobytes().translate(None, b"\0")
     return text
