@@ -245,12 +245,9 @@ def _one_pass(text: str, max_bodies: int) -> Frame:
 def _assemble(ids: list[str], lost: list[bool], xyz: Xyz, state: States) -> tuple[Body, ...]:
     """The bodies ``ids`` in order, the tracked ones viewing the rows of ``xyz (K,J,3)`` and
     ``state (K,J)`` in turn."""
-    bodies: list[Body] = []
-    k = 0
-    for body_id, gone in zip(ids, lost, strict=True):
-        bodies.append(Body(body_id) if gone else Body(body_id, xyz[k], state[k]))
-        k += not gone
-    return tuple(bodies)
+    rows = zip(xyz, state, strict=True)  # (iterating the arrays makes the row views in C)
+    return tuple(Body(i) if gone else Body(i, *next(rows))
+                 for i, gone in zip(ids, lost, strict=True))
 
 
 def _plain_bodies(chunks: list[str], topo: topology.Topology) -> tuple[Body, ...] | None:

@@ -15,6 +15,7 @@ import os
 import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import IO
 
@@ -34,6 +35,9 @@ def _quote(text: str) -> str:
     return json.encoder.encode_basestring_ascii(text)
 
 
+_quote_topic = lru_cache(maxsize=256)(_quote)  # a recording has a few topics, each on many lines
+
+
 @dataclass(frozen=True)
 class Record:
     """One message: time (s), topic and SKEL/1 payload text."""
@@ -49,7 +53,7 @@ class Record:
         if type(t) is not float or not math.isfinite(t):  # an int, NaN/Infinity: json's way
             return json.dumps({"t": t, "topic": self.topic, "payload": self.payload},
                               separators=(",", ":"))
-        return (f'{{"t":{float.__repr__(t)},"topic":{_quote(self.topic)},'
+        return (f'{{"t":{float.__repr__(t)},"topic":{_quote_topic(self.topic)},'
                 f'"payload":{_quote(self.payload)}}}')
 
 
@@ -79,7 +83,7 @@ def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Itera
         raise RecordingError(f"{name}: {exc.strerror}") from None
     with fh:
         for lineno, line in enumerate(fh, start=1):
-            if not line.strip():
+            if not line or line.isspace():  # (as "not line.strip()", without copying the line)
                 continue
             try:
                 yield parse_line(line, f"{name}:{lineno}")
