@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -211,3 +213,47 @@ def test_serialize_writes_what_percent_4f_writes(seed: int, n: int, kind: str,
         bodies.sort(key=lambda b: b.lost)
     f = frame.Frame(seed, 0.25, tuple(bodies), {"src": "1"})
     assert frame.serialize(f) == _reference_text(f) == frame.serialize_reference(f)
+
+
+def test_plain_frames_are_read_by_byte_positions(monkeypatch: pytest.MonkeyPatch) -> None:
+    """What serialize writes is read by the fixed-layout reader, with float()'s values, -0.0
+    kept; the reference parser agrees."""
+    hits: list[bool] = []
+    fixed = frame._fixed
+
+    def spy(*args: Any) -> object:
+        out = fixed(*args)
+        hits.append(out is not None)
+        return out
+
+    monkeypatch.setattr(frame, "_fixed", spy)
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(-9.9, 9.9, (J, 3))
+    xyz[:4, 0] = [-0.0, -1e-5, 9.99994, -9.99994]
+    f = frame.Frame(1, 0.5, (_body("a", rng), frame.Body("b", xyz, np.full(J, 2, np.int8)),
+                             frame.Body("c")))
+    data = frame.serialize(f)
+    g = frame.parse(data)
+    assert hits == [True]
+    assert _outcome(frame.parse, data) == _outcome(frame.parse_reference, data)
+    a, b = g.bodies[0].xyz, g.bodies[1].xyz
+    assert a is not None and b is not None
+    assert np.signbit(b[:2, 0]).all() and b[2, 0] == 9.9999
+    assert [float(v) for v in data.split(b"\n")[3].split()[1:4]] == a[1].tolist()
+
+
+@pytest.mark.parametrize("line", [
+    "Head -0.1000 0.2000-0.3000 T", "Head --0.1000 0.2000 0.3000 T", "Head 0.1000 0.2000 0.3000 -T",
+    "Head  -0.1000 0.2000 0.3000 T", "Head -0.10000 0.2000 0.3000 T", "Head 10.1000 0.2 0.3 T",
+    "Head +0.1000 0.2000 0.3000 T", "Head -0.1000 0.2000 0.3000 TT", "Head -.1000 0.2000 0.3000 T",
+    "Head -0.1000 0.2000 0.3000 0", "Head -0.1000 0.2000 0.3000 -", "Head-0.1000 0.2000 0.3000 T",
+    "Head 0.1000 0.2000 0.3000 T ", "Head 0.1000 0.2000 0.3000-T", "Head 0.1000 0.20000.3000 T",
+])
+def test_near_plain_lines_answer_as_the_reference(line: str) -> None:
+    """A line of a serialize-like frame changed where the fixed-layout reader looks."""
+    rng = np.random.default_rng(6)
+    text = frame.serialize(frame.Frame(1, 0.5, (_body("1", rng), _body("2", rng)))).decode()
+    lines = text.split("\n")
+    at = next(i for i, x in enumerate(lines) if x.startswith("Head "))
+    data = "\n".join([*lines[:at], line, *lines[at + 1:]]).encode()
+    assert _outcome(frame.parse, data) == _outcome(frame.parse_reference, data)
