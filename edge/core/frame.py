@@ -288,20 +288,24 @@ _PLACES = np.array([0.0, 1e4, 0.0, 1e3, 1e2, 1e1, 1.0])  # "-d.dddd": each byte'
 _ASCII_ZERO = 48 * float(_PLACES.sum())  # what the places add up to over b"0" bytes
 _SCALE = np.zeros(256)  # a field's first byte → the count of 0.1 mm in one metre, signed
 _SCALE[ord(" ")], _SCALE[ord("-")] = 1e4, -1e4
+_SPACED_STATE = np.full(65536, -1, dtype=np.int8)  # the two bytes " S" as one uint16 → S's code
+for _letter, _code in STATE_OF.items():
+    _SPACED_STATE[np.frombuffer(f" {_letter}".encode(), dtype=np.uint16)[0]] = _code
 
 
 @lru_cache(maxsize=64)
 def _layout(joints: tuple[str, ...], n_bodies: int
             ) -> tuple[bytes, npt.NDArray[np.intp], npt.NDArray[np.intp]] | None:
     """``n_bodies`` bodies' lines, every joint in wire order, joined as ``_PLAIN`` makes them
-    (``?`` for each state); where to read each line's three 7-byte fields (``L·3·7``, L = K·J
-    lines) then its state (``L``); where the states are. None when a name is not all letters."""
+    (``?`` for each state); where to read each line's " <S>" (``L·2``, L = K·J lines) then its
+    three 7-byte fields (``L·3·7``); where the states are. None when a name is not all letters."""
     if not all(name.isascii() and name.isalpha() for name in joints):
         return None
     lines = [f"{name}{' 0.0000' * 3} ?" for name in joints] * n_bodies
     state = np.cumsum([len(line) + 1 for line in lines]) - 2  # (L,) the byte before each "\n"
     fields = state[:, None] - 22 + np.arange(21)  # (L, 21): the 21 bytes before " <S>"
-    return "\n".join(lines).encode("ascii"), np.concatenate([fields.ravel(), state]), state
+    spaced = state[:, None] + np.arange(-1, 1)  # (L, 2)
+    return "\n".join(lines).encode("ascii"), np.concatenate([spaced.ravel(), fields.ravel()]), state
 
 
 def _fixed(lines: str, joints: tuple[str, ...], n_bodies: int) -> tuple[Xyz, States] | None:
@@ -323,13 +327,10 @@ def _fixed(lines: str, joints: tuple[str, ...], n_bodies: int) -> tuple[Xyz, Sta
         return None
     np.frombuffer(plain, dtype=np.uint8)[states] = ord("?")
     cells = np.frombuffer(packed, dtype=np.uint8).take(where)
-    n_lines = len(states)
-    fields = cells[:-n_lines].reshape(-1, 7)  # (3L, 7): " d.dddd" or "-d.dddd"
-    n_neg = np.count_nonzero(fields[:, 0] == ord("-"))
-    state = _STATE_CODE.take(cells[-n_lines:])
-    if (plain != want or packed.count(b"-") != n_neg or len(text) - len(packed) != n_neg
-            or state.min() < 0):
-        return None
+    state = _SPACED_STATE.take(cells[:2 * len(states)].view(np.uint16))  # " <S>": no "-" there
+    fields = cells[2 * len(states):].reshape(-1, 7)  # (3L, 7): " d.dddd" or "-d.dddd"
+    if plain != want or len(text) - len(packed) != packed.count(b"-") or state.min() < 0:
+        return None  # (so every "-" is a field's sign, and came with its space)
     # n = Σ digit·place, an exact integer count of 0.1 mm; n / ±10⁴ is correctly rounded, so
     # it is the double nearest the decimal, as float() reads it (and -0.0 for "-0.0000")
     xyz = fields @ _PLACES
