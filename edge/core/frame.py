@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
 from itertools import chain
+from operator import attrgetter
 
 import numpy as np
 import numpy.typing as npt
@@ -414,19 +415,18 @@ def serialize(frame: Frame) -> bytes:
     tables do not take, by one ``%`` format call (``serialize_reference``). Both give exactly
     the text of ``"%.4f"`` for each coordinate.
     """
-    bodies = frame.bodies
-    tracked = [b for b in bodies if b.xyz is not None and b.state is not None]
-    k = len(tracked)
-    if any(b.xyz is not None and b.state is not None for b in bodies[k:]):
+    if not frame.bodies:  # (nothing to look up)
         return serialize_reference(frame)
-    text = _lines(frame.topology, tuple(b.id for b in tracked),
-                  [b.xyz for b in tracked if b.xyz is not None],
-                  [b.state for b in tracked if b.state is not None]) if k else b""
-    if text is None:
+    ids, xyz, state = zip(*map(attrgetter("id", "xyz", "state"), frame.bodies), strict=True)
+    tracked = [x is not None and s is not None for x, s in zip(xyz, state, strict=True)]
+    k = tracked.index(False) if False in tracked else len(tracked)
+    text = _lines(frame.topology, ids[:k], xyz[:k], state[:k]) if k else b""
+    if text is None or True in tracked[k:]:  # (a tracked body after a lost one)
         return serialize_reference(frame)
-    head = " ".join([f"{MAGIC} seq={frame.seq} t={frame.t:.6f}",
-                     *[f"{key}={v}" for key, v in frame.extra.items()]])
-    tail = "".join([f"body {b.id} lost\n" for b in bodies[k:]])
+    head = f"{MAGIC} seq={frame.seq} t={frame.t:.6f}"
+    if frame.extra:
+        head = " ".join([head, *[f"{key}={v}" for key, v in frame.extra.items()]])
+    tail = "".join([f"body {i} lost\n" for i in ids[k:]]) if k < len(ids) else ""
     return b"".join((head.encode("ascii"), b"\n", text, tail.encode("ascii")))
 
 
@@ -490,7 +490,8 @@ def _rows(name: str, ids: tuple[str, ...]) -> tuple[npt.NDArray[np.uint64], int]
     return tpl, nw
 
 
-def _lines(name: str, ids: tuple[str, ...], xyz: list[Xyz], state: list[States]) -> bytes | None:
+def _lines(name: str, ids: tuple[str, ...], xyz: tuple[Xyz, ...], state: tuple[States, ...]
+           ) -> bytes | None:
     """``body <id>`` and the joint lines of each tracked body (``xyz (J,3)``, ``state (J,)``),
     or None when a number is not finite, not under 10 m in magnitude, or within 1e-5 of 0.1 mm
     of a rounding tie (then Python's formatting decides), or an id is too long for a row.
