@@ -11,16 +11,19 @@ barely moves it). A quiet sensor at 2 m and a noisy one at 4 m then get the filt
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import numpy as np
 import numpy.typing as npt
 
 from edge import config
 from edge.core import smooth
-from edge.core.frame import E, F, I, T
+from edge.core.frame import E, F, I, N, T
 from edge.core.topology import GROUPS, Topology
 
 Array = npt.NDArray[np.float64]
 Rows = smooth.Rows
+Codes = npt.NDArray[np.signedinteger[Any]]  # joint states (int8 or intp)
 
 INIT_POS = 0.05  # m: edge's uncertainty of a body's first position
 ADAPT_CAP = 3.0  # speed raises the process noise to at most 1 + this many times
@@ -29,13 +32,39 @@ CLIP = 9.0  # a noise sample counts for at most this many times the current esti
 WANDER0 = 0.01  # m²/s: the readings' wander before anything is learned (10 cm/√s)
 WANDER_MAX = 1.0  # m²/s
 VEL_GATE = 10.0  # the velocity's gate is this many times tighter than the position's
-FULL_CV = True  # the filter predicts at full velocity; the gain applies to the display
 GAIN_MIN = 0.0  # the prediction gain stays within [GAIN_MIN, 1]
 GAIN0 = 0.5  # the prediction gain before anything is learned
 NOISE_MIN, NOISE_MAX = 0.001, 0.05  # m: the learned σ of a tracked joint stays within
 JUMP = 0.35  # m: most of a body's seen joints this far off their prediction (at least
 JUMP_MIN = 4  # this many of them): the sensor put the body somewhere else as a whole
 JUMP_VEL = 0.01  # m²/s²: the velocity variance a body starts again with (0.1 m/s σ)
+
+
+class _Spread(NamedTuple):
+    """Index tables that spread K bodies' values to their joints without broadcasting (a
+    broadcast costs numpy several times a plain element-wise pass on arrays this small):
+    ``a[joint]`` (K,J), ``a[joint3]`` (K,J,3) and ``a[group]`` (K,G) for a (K,) array ``a``,
+    ``b.ravel()[flat3]`` (K,J,3) for a contiguous (K,J) array ``b``, and ``c.ravel()[flat_j]``
+    (K,J) = c[:, gi] (each joint's group) for a contiguous (K,G) array ``c``."""
+
+    joint: npt.NDArray[np.intp]
+    joint3: npt.NDArray[np.intp]
+    group: npt.NDArray[np.intp]
+    flat3: npt.NDArray[np.intp]
+    flat_j: npt.NDArray[np.intp]
+
+
+class _Ahead(NamedTuple):
+    """The K bodies' filters predicted at full velocity over ``dt`` (K,) s, unchanged."""
+
+    dt: Array
+    at: _Spread  # the index tables for K bodies
+    steps: Array  # (2,K,J,3): the step into the measurement z − x and the step v dt
+    pair: Array  # (2,K,J,3): v dt twice (``steps``·``pair``: (v dt)·(z − x), |v dt|²)
+    x: Array  # (K,J,3) x + v dt
+    y: Array  # (K,J,3) the innovation z − (x + v dt)
+    yy: Array  # (K,J) |y|²
+    exact: bool  # dt is also min(max(t − t_f, 0), 1): no slot's was below 10⁻⁴ s or over 1 s
 
 
 class Tracker:
@@ -57,15 +86,16 @@ class Tracker:
         # the learned prediction gain per group: sums of (v dt)·(z − x) and |v dt|²
         self.z_last = np.zeros((slots, J, 3))  # the newest measurement and the step into it
         self.d_last = np.zeros((slots, J, 3))
-        self.t_last = np.zeros((slots, J), dtype=bool)  # tracked in the newest frame
-        self.t_prev_ = np.zeros((slots, J), dtype=bool)  # and in the one before
-        self.g_num = np.zeros((slots, len(GROUPS)))
-        self.g_den = np.zeros((slots, len(GROUPS)))
+        self.t_last = np.zeros((slots, J))  # 1 where tracked in the newest frame
+        self.t_prev_ = np.zeros((slots, J))  # and in the one before
+        self.g_sums = np.zeros((slots, 2, len(GROUPS)))  # (Σ num, Σ den) per slot
+        self.g_num, self.g_den = self.g_sums[:, 0], self.g_sums[:, 1]
         self.gain = np.zeros((slots, len(GROUPS)))
         # r2g and gain spread to the joints (S,J): kept beside the groups' values, so the
         # hot path reads them as views instead of gathering them every frame
         self.r2j = np.zeros((slots, J))
         self.gain_j = np.zeros((slots, J))
+        self._spreads: dict[int, _Spread] = {}
         self.configure(cfg)
         self.r2g[:] = cfg.noise_tracked**2
         self.wg[:] = WANDER0
@@ -83,46 +113,65 @@ class Tracker:
             self.q = np.full(self.topo.n_joints, cfg.process_noise)
         self.q_speed = self.q / max(cfg.adapt_speed, 1e-9) ** 2
         self.q_cap = ADAPT_CAP * self.q
+        slots = len(self.fresh)  # (S,J) copies for K ≤ S bodies: element-wise, no broadcast
+        self.q_t, self.q_speed_t, self.q_cap_t = (np.tile(a, (slots, 1))
+                                                  for a in (self.q, self.q_speed, self.q_cap))
         self.gate2 = max(3.0 * cfg.gate**2, 1e-300)  # d² is χ² with 3 dof: gate σ per axis
+        # by state code (N, I, T, F, E): r² = max(scale · own, floor), ``_noise``'s choice
+        # without its masks: own for T or F, max(σ_I², 4 own) for I, σ_E² otherwise
+        ne2, ni2 = cfg.noise_estimated**2, cfg.noise_inferred**2
+        by_state = np.zeros((2, 5))
+        by_state[:, [N, I, T, F, E]] = [[0.0, 4.0, 1.0, 1.0, 0.0], [ne2, ni2, 0.0, 0.0, ne2]]
+        self.r2_scale, self.r2_floor = by_state
+        self.seen_of: Array = np.isin(np.arange(5), [T, F]).astype(np.float64)  # (5,) 1: T or F
+        self.tracked_of: Array = (np.arange(5) == T).astype(np.float64)  # (5,) 1: T
+        self.r2_paper = np.maximum(cfg.noise_tracked**2 * self.r2_scale, self.r2_floor)
 
     def reset(self, row: int) -> None:
         self.fresh[row] = True
         self.r2g[row] = self.cfg.noise_tracked**2
         self.wg[row] = WANDER0
         self.blend_x[row] = 0.0
-        self.t_last[row] = False
-        self.t_prev_[row] = False
+        self.t_last[row] = 0.0
+        self.t_prev_[row] = 0.0
         self.g_num[row] = 0.0
         self.g_den[row] = 0.0
         self.gain[row] = GAIN0 if self.edge else 1.0
         self.r2j[row] = self.cfg.noise_tracked**2
         self.gain_j[row] = self.gain[row, 0]
 
-    def noise(self, rows: Rows, state: npt.NDArray[np.int8]) -> Array:
+    def noise(self, rows: Rows, state: Codes) -> Array:
         """Measurement variance per axis (K,J), m², by corrected state."""
         return self._noise(rows, state)[0]
 
-    def _noise(self, rows: Rows, state: npt.NDArray[np.int8]
-               ) -> tuple[Array, Array | None, npt.NDArray[np.bool_]]:
+    def _noise(self, rows: Rows, state: Codes) -> tuple[Array, Array | None, Array]:
         """``noise``, with the learned tracked-joint variance per joint (K,J) (None for the
-        paper) and the mask of joints the sensor saw (T or F) it was made from."""
-        cfg = self.cfg
-        own = self.r2j[rows] if self.edge else None
-        tracked = own if own is not None else np.full(state.shape, cfg.noise_tracked**2)
-        seen = (state == T) | (state == F)
-        r2 = np.where(seen, tracked, cfg.noise_estimated**2)
-        return np.where(state == I, np.maximum(cfg.noise_inferred**2, 4.0 * tracked), r2), own, seen
+        paper) and the joints the sensor saw (T or F) it was made from (K,J), 1 where seen,
+        else 0."""
+        seen: Array = self.seen_of[state]
+        if not self.edge:  # one tracked-joint noise: the variance is a table look-up
+            paper: Array = self.r2_paper[state]
+            return paper, None, seen
+        own = self.r2j[rows]
+        # T or F: own;  I: max(σ_I², 4 own);  else σ_E² (own > 0, so max(0, σ_E²) = σ_E²)
+        r2: Array = np.maximum(own * self.r2_scale[state], self.r2_floor[state])
+        return r2, own, seen
 
     def update(self, rows: Rows, z: Array, state: npt.NDArray[np.int8], t: float,
                arrival: float, offset: float) -> npt.NDArray[np.int8]:
         """Filter the K bodies' measurements ``z`` (K,J,3) captured at ``t``; returns the
         states to show (a joint the gate refused is shown as estimated)."""
         bank = self.bank
-        r2, own, seen = self._noise(rows, state)
+        code = state.astype(np.intp)  # (the look-up tables index fastest by intp)
+        r2, own, seen = self._noise(rows, code)
+        ahead = None
         if self.edge:
-            self._jumped(rows, z, seen, r2, t)
+            ahead = self._ahead(rows, z, t)
+            if self._jumped(rows, z, seen, r2, t, ahead):
+                ahead = None  # those filters started again: predict them anew
         new = self.fresh[rows]
         if np.count_nonzero(new):
+            ahead = None
             new = new.copy()  # a body just appeared, or the clock jumped
             # edge does not take a first frame at its word (it may hold a glitch): the start
             # position gets at least INIT_POS of uncertainty, so the next frames can pull it
@@ -136,16 +185,18 @@ class Tracker:
                 return state
             old = ~new
             rows, z, r2, part = smooth.index(rows)[old], z[old], r2[old], state[old].copy()
-            seen = seen[old]
+            seen, code = seen[old], code[old]
             own = None if own is None else own[old]
         else:
             old = None
             part = state.copy()
-        dt = np.maximum(t - self.tf[rows], 1e-4)
         if self.edge:
             assert own is not None
-            part = self._filter(rows, z, r2, part, dt, t, arrival, offset, own, seen)
+            if ahead is None:
+                ahead = self._ahead(rows, z, t)
+            part = self._filter(rows, z, r2, part, code, t, arrival, offset, own, seen, ahead)
         else:
+            dt = np.maximum(t - self.tf[rows], 1e-4)
             bank.predict(rows, dt, self.q)
             y, S, _ = bank.innovation(rows, z, r2)
             bank.update(rows, y, S, None)
@@ -156,8 +207,39 @@ class Tracker:
         out[old] = part
         return out
 
-    def _jumped(self, rows: Rows, z: Array, seen: npt.NDArray[np.bool_], r2: Array,
-                t: float) -> None:
+    def _spread(self, k: int) -> _Spread:
+        """The index tables that spread K bodies' values to their joints (``_Spread``)."""
+        tables = self._spreads.get(k)
+        if tables is None:
+            J, G = self.topo.n_joints, len(GROUPS)
+            body = np.arange(k, dtype=np.intp)
+            tables = self._spreads[k] = _Spread(
+                np.repeat(body, J).reshape(k, J), np.repeat(body, J * 3).reshape(k, J, 3),
+                np.repeat(body, G).reshape(k, G),
+                np.repeat(np.arange(k * J, dtype=np.intp), 3).reshape(k, J, 3),
+                body[:, None] * G + self.gi)
+        return tables
+
+    def _ahead(self, rows: Rows, z: Array, t: float) -> _Ahead:
+        """The prediction of the K bodies' filters at full velocity over dt = max(t − t_f,
+        10⁻⁴) s, without changing them (``_Ahead``)."""
+        bank = self.bank
+        raw = t - self.tf[rows]  # (K,) s since each slot's newest measurement
+        dt = np.maximum(raw, 1e-4)
+        at = self._spread(len(dt))
+        x = bank.x[rows]
+        steps = np.empty((3, *z.shape))  # (3,K,J,3)
+        np.subtract(z, x, out=steps[0])  # z − x, before the prediction moves x
+        vdt = np.multiply(bank.v[rows], dt[at.joint3], out=steps[1])
+        steps[2] = vdt
+        x = x + vdt  # x + v dt
+        y = z - x
+        span = raw.tolist()
+        return _Ahead(dt, at, steps[:2], steps[1:], x, y, smooth.dot(y, y),
+                      min(span) >= 1e-4 and max(span) <= 1.0)
+
+    def _jumped(self, rows: Rows, z: Array, seen: Array, r2: Array, t: float,
+                ahead: _Ahead) -> bool:
         """Start again, from this frame, the bodies the sensor has put somewhere else as a
         whole: most of their seen joints (T or F, at least ``JUMP_MIN``) are more than ``JUMP``
         off where their filters predicted them. A Kinect does this when two people merge or it
@@ -165,54 +247,69 @@ class Tracker:
         speed limit made for one glitching joint would then show the body dragged between the
         places, and a velocity learned from the jump would carry it past both. The restarted
         filter takes the frame at its word (its own noise, velocity σ 0.1 m/s), and the
-        pipeline shows it there at once (``restarted``). ``seen`` (K,J): T or F, from
-        ``_noise``."""
-        n = np.count_nonzero(seen, axis=1)
-        cand = (n >= JUMP_MIN) & ~self.fresh[rows]
-        if not np.count_nonzero(cand):
-            return
+        pipeline shows it there at once (``restarted``). ``seen`` (K,J): 1 where T or F, from
+        ``_noise``; ``ahead``: the filters' prediction, whose |y|² is the offset's when its dt
+        is this one, min(max(t − t_f, 0), 1). True when some body started again."""
         bank = self.bank
-        dt = np.minimum(np.maximum(t - self.tf[rows], 0.0), 1.0)[:, None, None]
-        off = z - (bank.x[rows] + bank.v[rows] * dt)
-        far = np.count_nonzero(seen & (smooth.dot(off, off) > JUMP**2), axis=1)
-        jump = cand & (2 * far > n)
-        if np.count_nonzero(jump):
-            r = smooth.index(rows)[jump]
-            bank.start(r, z[jump], r2[jump], JUMP_VEL)
-            self.tf[r] = t
-            self.blend_x[r] = 0.0
-            self.restarted = r  # read and cleared by the pipeline after each update
+        if ahead.exact:
+            off2 = ahead.yy  # (K,J) m²
+        else:
+            dt = np.minimum(np.maximum(t - self.tf[rows], 0.0), 1.0)[:, None, None]
+            off = z - (bank.x[rows] + bank.v[rows] * dt)
+            off2 = smooth.dot(off, off)
+        far = off2 > JUMP**2
+        if not np.count_nonzero(far):  # no joint that far off: no body moved as a whole
+            return False
+        on = seen > 0.0
+        n = np.count_nonzero(on, axis=1)
+        cand = (n >= JUMP_MIN) & ~self.fresh[rows]
+        jump = cand & (2 * np.count_nonzero(on & far, axis=1) > n)
+        if not np.count_nonzero(jump):
+            return False
+        r = smooth.index(rows)[jump]
+        bank.start(r, z[jump], r2[jump], JUMP_VEL)
+        self.tf[r] = t
+        self.blend_x[r] = 0.0
+        self.restarted = r  # read and cleared by the pipeline after each update
+        return True
 
-    def _filter(self, rows: Rows, z: Array, r2: Array, part: npt.NDArray[np.int8], dt: Array,
-                t: float, arrival: float, offset: float, own: Array, seen: npt.NDArray[np.bool_]
-                ) -> npt.NDArray[np.int8]:
+    def _filter(self, rows: Rows, z: Array, r2: Array, part: npt.NDArray[np.int8],
+                code: Codes, t: float, arrival: float, offset: float, own: Array,
+                seen: Array, ahead: _Ahead) -> npt.NDArray[np.int8]:
         """edge's predict → learn → gate → update → blend of the K bodies not starting now
-        (``own`` (K,J) the learned tracked-joint variance, ``seen`` the joints tracked or
-        fitted)."""
-        cfg, bank, gi = self.cfg, self.bank, self.gi
-        q = self.q
-        v = bank.v[rows]
+        (``own`` (K,J) the learned tracked-joint variance, ``seen`` 1 at the joints tracked or
+        fitted, ``ahead`` their prediction)."""
+        cfg, bank = self.cfg, self.bank
+        dt, at, y, yy = ahead.dt, ahead.at, ahead.y, ahead.yy
+        k = len(dt)
+        e = dt[at.joint]  # (K,J) dt of each joint
+        q = self.q_t[:k]
         if cfg.adapt_speed > 0:  # q (1 + min(|v|²/a², 3)): fast joints turn faster; capped,
             # or noise in v would feed itself through q
-            q = np.minimum(smooth.dot(v, v) * self.q_speed, self.q_cap) + self.q
-        e = dt[:, None]
-        vdt = v * e[..., None]  # the step at full velocity, v dt
-        moved = z - bank.x[rows]  # z − x, before the prediction moves x
-        tr = part == T
+            v = bank.v[rows]
+            q = np.minimum(smooth.dot(v, v) * self.q_speed_t[:k], self.q_cap_t[:k]) + q
+        tr = self.tracked_of[code]  # (K,J) 1 where T
         # (K,J) the wander over dt, of what the sensor tracks: an estimate does not wander
-        own_w = self.wg[rows][:, gi] * e
+        own_w = self.wg[rows].ravel()[at.flat_j] * e
         w = own_w * seen
-        self._predict(rows, e, q, None if FULL_CV else self.gain[rows][:, gi] * e, w)
-        y = z - bank.x[rows]
+        self._predict(rows, ahead.x, e, q, w)
         S = bank.pp[rows] + r2
-        yy = smooth.dot(y, y)
         d2 = yy / S
         far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
-        a0 = (1.0 - np.exp(-dt / NOISE_TAU))[:, None]
-        self._learn_noise(rows, z, tr, a0, own)
-        use = tr & ~far
-        self._learn_wander(rows, yy, S - r2 - w, use, dt, own_w, a0)
-        self._learn_gain(rows, vdt, moved, use, a0)
+        a0 = (1.0 - np.exp(-dt / NOISE_TAU))[at.group]  # (K,G) 1 − e^(−dt/τ)
+        use = np.where(far, 0.0, tr)  # 1 where tracked and not gated
+        # the three learners' per-joint samples (6,K,J), summed per group by one product:
+        # the noise's samples and joints, the gain's (v dt)·(z − x) and |v dt|², the wander's
+        # joints (twice: the gain's pair is masked by them without a broadcast)
+        per = np.empty((6, *d2.shape))
+        d, use_n = self._noise_samples(rows, z, tr, own, per[:2])
+        per[4] = use
+        per[5] = use
+        np.multiply(smooth.dot(ahead.steps, ahead.pair), per[4:], out=per[2:4])
+        sums = per @ self.onehot  # (6,K,G)
+        self._learn_noise(rows, z, d, tr, use_n, sums[0], sums[1], a0, at)
+        self._learn_wander(rows, yy, S - r2 - w, use, dt[at.group], own_w, a0, sums[4])
+        self._learn_gain(rows, sums[2], sums[3], a0, at)
         if np.count_nonzero(far):
             # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
             # S' = S max(1, d²/gate²), so its pull k·y shrinks as 1/|y| (a glitch moves
@@ -223,7 +320,8 @@ class Tracker:
         if cfg.gate > 0:
             # a jump far beyond the noise is followed but not extrapolated: the velocity takes
             # it as if VEL_GATE times further off (the velocity's own soft gate)
-            k0, k1 = self._update(rows, y, S, np.maximum(d2 * (VEL_GATE**2 / self.gate2), 1.0))
+            k0, k1 = self._update(rows, y, S, np.maximum(d2 * (VEL_GATE**2 / self.gate2), 1.0),
+                                  at)
         else:
             k0, k1 = bank.update(rows, y, S, None)
         if cfg.blend > 0:
@@ -238,102 +336,118 @@ class Tracker:
             self.blend_t[rows] = arrival
         return part
 
-    def _update(self, rows: Rows, y: Array, S: Array, slow: Array) -> tuple[Array, Array]:
+    def _update(self, rows: Rows, y: Array, S: Array, slow: Array, at: _Spread
+                ) -> tuple[Array, Array]:
         """``KalmanBank.update`` with the velocity gain divided by ``slow`` (K,J):
         x = x + k0 y,  v = v + k1 y / slow,  P = (I − K H) P."""
         bank = self.bank
         pp, pv, vv = bank.pp[rows], bank.pv[rows], bank.vv[rows]
         k0 = pp / S
         k1 = pv / S / slow
-        bank.x[rows] += k0[..., None] * y
-        bank.v[rows] += k1[..., None] * y
-        bank.vv[rows] = vv - k1 * pv
-        bank.pv[rows] = pv * (1.0 - k0)
-        bank.pp[rows] = pp * (1.0 - k0)
+        x, v = bank.x[rows], bank.v[rows]
+        x += k0.ravel()[at.flat3] * y  # (the gains spread to the axes by index: no broadcast)
+        v += k1.ravel()[at.flat3] * y
+        vv -= k1 * pv
+        keep = 1.0 - k0
+        pv *= keep
+        pp *= keep
+        if not isinstance(rows, slice):  # an index array gathered copies: write them back
+            bank.pp[rows], bank.pv[rows], bank.vv[rows] = pp, pv, vv
+            bank.x[rows], bank.v[rows] = x, v
         return k0, k1
 
-    def _predict(self, rows: Rows, e: Array, q: Array, ge: Array | None, w: Array) -> None:
-        """Predict with the velocity taken at gain g (K,J) over dt, ``e = dt`` (K,1) and
-        ``ge = g dt`` (None: g = 1): F = [[1, g dt], [0, 1]], x = x + g v dt;
-        P = F P Fᵀ + Q, where Q adds the readings' wander ``w`` (K,J) m² to the position."""
+    def _predict(self, rows: Rows, x: Array, e: Array, q: Array, w: Array) -> None:
+        """Predict over dt, ``e = dt`` (K,J), to ``x`` = x + v dt (``_ahead``'s):
+        F = [[1, dt], [0, 1]]; P = F P Fᵀ + Q, where Q adds the readings' wander ``w`` (K,J)
+        m² to the position. (The learned gain applies to the display, ``pose``: the filter
+        predicts at full velocity.)"""
         bank = self.bank
-        if ge is None:
-            ge = e
         pp, pv, vv = bank.pp[rows], bank.pv[rows], bank.vv[rows]
         qd = q * e
-        bank.pp[rows] = pp + ge * (2.0 * pv + ge * vv) + qd * e * e / 3.0 + w
-        bank.pv[rows] = pv + ge * vv + 0.5 * qd * e
+        qde = qd * e
+        ev = e * vv
+        bank.pp[rows] = pp + e * ((pv + pv) + ev) + qde * e / 3.0 + w  # (pv + pv: 2 P_pv)
+        bank.pv[rows] = pv + ev + 0.5 * qde
         bank.vv[rows] = vv + qd
-        x = bank.x[rows]
-        x += bank.v[rows] * ge[..., None]
-        if not isinstance(rows, slice):
-            bank.x[rows] = x
+        bank.x[rows] = x
 
-    def _learn_gain(self, rows: Rows, unit: Array, moved: Array, use: npt.NDArray[np.bool_],
-                    a: Array) -> None:
+    def _learn_gain(self, rows: Rows, num: Array, den: Array, a: Array, at: _Spread) -> None:
         """The prediction gain per group that would have predicted the new measurements
-        best: g = Σ (v dt)·(z − x) / Σ |v dt|², over the group's tracked joints, followed with
-        time constant ``NOISE_TAU`` (``a`` (K,1) = 1 − e^(−dt/τ)), within [0, 1]. Where the
-        sensor's reading wanders more than it moves (feet of a person standing) g falls to 0
-        and the last reading is the best guess; where people move it rises."""
-        num = smooth.dot(unit, moved) * use @ self.onehot
-        den = smooth.dot(unit, unit) * use @ self.onehot
+        best: g = Σ (v dt)·(z − x) / Σ |v dt|², over the group's tracked joints (``num``,
+        ``den`` (K,G) this frame's sums), followed with time constant ``NOISE_TAU`` (``a``
+        (K,G) = 1 − e^(−dt/τ)), within [0, 1]. Where the sensor's reading wanders more than it
+        moves (feet of a person standing) g falls to 0 and the last reading is the best guess;
+        where people move it rises."""
         gn0, gd0 = self.g_num[rows], self.g_den[rows]
         gn = gn0 + a * (num - gn0)
         gd = gd0 + a * (den - gd0)
         self.g_num[rows], self.g_den[rows] = gn, gd
         g = np.minimum(np.maximum(gn / np.maximum(gd, 1e-30), GAIN_MIN), 1.0)  # clip
-        self.gain[rows] = np.where(gd > 1e-12, g, self.gain[rows])
-        self.gain_j[rows] = self.gain[rows][:, self.gi]
+        gain = np.where(gd > 1e-12, g, self.gain[rows])
+        self.gain[rows] = gain
+        self.gain_j[rows] = gain.ravel()[at.flat_j]
 
-    def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: npt.NDArray[np.bool_],
-                      dt: Array, own: Array, a0: Array) -> None:
+    def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: Array, dt: Array,
+                      own: Array, a0: Array, n: Array) -> None:
         """How fast the readings wander beyond the motion model, per group (covariance
         matching): for a filter that fits its data E[|y|²/3] = P⁻ + r², so the excess
         |y|²/3 − r² − P⁻(without wander) over dt is a sample of the wander rate, m²/s,
         followed with time constant ``NOISE_TAU`` (clipped like the noise). A Kinect's reading
         of a joint drifts by centimetres over seconds, slowly enough that the withheld frame
         shares it: the filter must follow it, not average it away. ``yy`` (K,J) is |y|²,
-        ``own`` (K,J) the current wander over dt, ``a0`` (K,1) = 1 − e^(−dt/τ)."""
+        ``use`` (K,J) 1 at the joints that count, ``own`` (K,J) the current wander over dt,
+        ``dt`` and ``a0`` (K,G) dt and 1 − e^(−dt/τ), ``n`` (K,G) the joints of ``use`` per
+        group."""
         wg = self.wg[rows]
         r2 = self.r2j[rows]
         excess = yy * (1.0 / 3.0) - r2 - prior
         sample = np.minimum(np.maximum(excess, 0.0), CLIP * np.maximum(own, r2)) * use
-        n = use @ self.onehot
-        mean = (sample @ self.onehot) / np.maximum(n, 1.0) / dt[:, None]
+        mean = (sample @ self.onehot) / np.maximum(n, 1.0) / dt
         a = a0 * (n > 0)
         wg += a * (mean - wg)
         self.wg[rows] = np.minimum(wg, WANDER_MAX)
 
-    def _learn_noise(self, rows: Rows, z: Array, tracked: npt.NDArray[np.bool_], a0: Array,
-                     own: Array) -> None:
+    def _noise_samples(self, rows: Rows, z: Array, tracked: Array, own: Array, out: Array
+                       ) -> tuple[Array, Array]:
+        """``_learn_noise``'s samples: the step d_k = z_k − z_{k−1} (K,J,3) and the joints
+        tracked (``tracked`` 1) in this frame and the one before (K,J), with into ``out``
+        (2,K,J) the samples −d_k · d_{k−1}/3 (each clipped to ``CLIP`` r², ``own`` (K,J)) of
+        the joints tracked in all three frames, and those joints (1). The masks are 0/1
+        floats: their products are the logical and."""
+        d = z - self.z_last[rows]
+        use = self.t_last[rows] * tracked
+        both = np.multiply(use, self.t_prev_[rows], out=out[1])
+        sample = smooth.dot(d, self.d_last[rows]) * (-1.0 / 3.0)
+        np.multiply(np.minimum(np.maximum(sample, 0.0), CLIP * own), both, out=out[0])
+        return d, use
+
+    def _learn_noise(self, rows: Rows, z: Array, d: Array, tracked: Array,
+                     use: Array, sums: Array, n: Array, a0: Array,
+                     at: _Spread) -> None:
         """The white part of the measurement noise, per group, from the steps between
         measurements: for a reading that is motion (or slow wander) plus white noise of
         variance r² per axis, two successive steps d_k = z_k − z_{k−1} share one noise sample
         with opposite signs, so E[d_k · d_{k−1}] = −3 r² + (motion, which only raises it):
         r² ≈ −mean(d_k · d_{k−1})/3 over the group's joints tracked in all three frames,
         followed with time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` r²; ``a0``
-        (K,1) = 1 − e^(−dt/τ)). Motion makes it err low, towards following the sensor, never
-        towards lag."""
-        d = z - self.z_last[rows]
-        use = tracked & self.t_last[rows]
-        both = use & self.t_prev_[rows]
-        r2g = self.r2g[rows]  # (K,G); own (K,J) is it by joint
-        sample = -smooth.dot(d, self.d_last[rows]) * (1.0 / 3.0)
-        sample = np.minimum(np.maximum(sample, 0.0), CLIP * own) * both
-        n = both @ self.onehot  # (K,G) joints per group
-        mean = (sample @ self.onehot) / np.maximum(n, 1.0)
+        (K,G) = 1 − e^(−dt/τ)). Motion makes it err low, towards following the sensor, never
+        towards lag. ``d``, ``use`` and ``sums``, ``n`` (K,G) (the samples' sums and their
+        joints per group) from ``_noise_samples``."""
+        r2g = self.r2g[rows]  # (K,G)
         a = a0 * (n > 0)
-        r2g += a * (mean - r2g)
-        self.r2g[rows] = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
-        self.r2j[rows] = self.r2g[rows][:, self.gi]
+        r2g += a * (sums / np.maximum(n, 1.0) - r2g)
+        r2g = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
+        self.r2g[rows] = r2g
+        self.r2j[rows] = r2g.ravel()[at.flat_j]
         self.z_last[rows] = z
-        self.d_last[rows] = np.where(use[..., None], d, 0.0)
+        # the step, for the next frame's samples: those of a joint not in ``use`` are masked
+        # there (its t_prev is 0), so it is kept as it is
+        self.d_last[rows] = d
         self.t_prev_[rows] = use
         self.t_last[rows] = tracked
 
     def t_prev(self, rows: Rows) -> npt.NDArray[np.bool_]:
-        return self.t_prev_[rows]
+        return self.t_prev_[rows] > 0.0
 
     def pose(self, rows: Rows, target: float, now: float) -> tuple[Array, Array, Array]:
         """Positions (K,J,3) predicted to sensor time ``target`` (at most ``max_predict``
