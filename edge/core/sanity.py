@@ -23,8 +23,8 @@ argument.
 
 from __future__ import annotations
 
+import bisect
 import math
-import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -92,25 +92,29 @@ def centre(body: Body) -> Vec | None:
     return mean
 
 
-def _centres(bodies: tuple[Body, ...]) -> tuple[list[Vec | None], float] | None:
-    """Every body's ``centre`` and the largest |coordinate| of the frame (NaN if any is
-    not a number), from one stacked array: the per-body loop's results, a few calls instead
-    of several per body. None when the bodies do not stack (different shapes)."""
+def _centres(bodies: tuple[Body, ...]) -> tuple[list[Vec | None], float, Vec] | None:
+    """Every body's ``centre``, the largest |coordinate| of the frame (NaN if any is not a
+    number) and the centres of the bodies that have one, stacked (K,3), from one stacked
+    array: the per-body loop's results, a few calls instead of several per body. None when
+    the bodies do not stack (different shapes)."""
     xyz = [b.xyz for b in bodies if b.xyz is not None and len(b.xyz)]
     out: list[Vec | None] = [None] * len(bodies)
     if not xyz:
-        return out, 0.0
-    try:
-        stacked = np.asarray(np.stack(xyz), dtype=np.float64)
-    except ValueError:
+        return out, 0.0, np.zeros((0, 3))
+    shape = xyz[0].shape
+    if len(shape) != 2 or any(a.shape != shape for a in xyz):
         return None
-    means = stacked.mean(axis=1)  # (K,3): the same sums, in the same order, as each body's
+    # (K,J,3) as np.stack makes it (one concatenate, without stack's per-array views)
+    stacked = np.concatenate(xyz, dtype=np.float64).reshape(len(xyz), *shape)
+    # (K,3): the same sums, in the same order, as each body's ``mean`` (which is this sum
+    # divided by the count), without mean's own bookkeeping
+    means = np.add.reduce(stacked, axis=1) / stacked.shape[1]
     k = 0
     for i, b in enumerate(bodies):
         if b.xyz is not None and len(b.xyz):
             out[i] = means[k]
             k += 1
-    return out, float(np.abs(stacked).max())
+    return out, float(np.abs(stacked).max()), means
 
 
 class Tracker:
@@ -119,12 +123,30 @@ class Tracker:
     def __init__(self, limits: Limits | None = None) -> None:
         self.limits = limits or Limits()
         self.offsets: deque[float] = deque(maxlen=self.limits.window)
+        self._ranked: list[float] = []  # ``offsets``, sorted (kept beside it for the median)
         self.clock_candidates: list[float] = []
         self.places: dict[str, _Place] = {}
+        # the previous frame's ids and centres (K,3), when every one of its bodies has its
+        # place from it and nothing else changed ``places`` since: the next frame of the same
+        # bodies is checked all at once (``_moved``)
+        self._last: tuple[tuple[str, ...], Vec, float] | None = None
 
     def reference(self) -> float | None:
-        """The sensor's clock offset (t − arrival) from its recent accepted frames."""
-        return statistics.median(self.offsets) if self.offsets else None
+        """The sensor's clock offset (t − arrival) from its recent accepted frames: their
+        median, as ``statistics.median`` gives it."""
+        ranked = self._ranked
+        n = len(ranked)
+        if not n:
+            return None
+        i = n // 2
+        return ranked[i] if n % 2 else (ranked[i - 1] + ranked[i]) / 2
+
+    def _offset(self, offset: float) -> None:
+        """Append one accepted frame's offset to ``offsets`` (and ``_ranked``)."""
+        if len(self.offsets) == self.offsets.maxlen:
+            del self._ranked[bisect.bisect_left(self._ranked, self.offsets[0])]
+        self.offsets.append(offset)
+        bisect.insort(self._ranked, offset)
 
     def check(self, fr: Frame, arrival: float) -> Verdict:
         lim = self.limits
@@ -153,19 +175,28 @@ class Tracker:
                                "sensor's clock")
             # the sensor itself moved to a new clock: start over on it
             self.offsets.clear()
-            self.offsets.extend(cands)
+            self._ranked.clear()
+            for c in cands[-lim.window:]:
+                self._offset(c)
             self.places.clear()
+            self._last = None
             reset = True
         self.clock_candidates.clear()
-        verdict = self._places(fr, t, reset, centres[0] if centres is not None else None)
+        verdict = (self._places(fr, t, reset, centres[0], centres[2]) if centres is not None
+                   else self._places(fr, t, reset))
         if verdict.reason is None:
-            self.offsets.append(offset)
+            self._offset(offset)
         return verdict
 
     def _places(self, fr: Frame, t: float, reset: bool,
-                centres: list[Vec | None] | None = None) -> Verdict:
-        """``centres``: each body's ``centre`` when already computed (``_centres``)."""
+                centres: list[Vec | None] | None = None, stacked: Vec | None = None
+                ) -> Verdict:
+        """``centres``: each body's ``centre`` when already computed, and ``stacked`` those
+        that are not None (``_centres``)."""
+        if centres is not None and stacked is not None and self._moved(fr, t, centres, stacked):
+            return PUSH
         lim = self.limits
+        self._last = None
         restart: list[str] = []
         seen: dict[str, Vec] = {}
         for i, body in enumerate(fr.bodies):
@@ -194,12 +225,46 @@ class Tracker:
             restart.append(body.id)  # it really is elsewhere now (another person, say)
         for body_id, c in seen.items():
             self.places[body_id] = _Place(c, t)
-        for body_id in [b for b, p in self.places.items() if t - p.t > 2.0 or t < p.t - 2.0]:
-            del self.places[body_id]
+        self._expire(t)
         if restart:  # this frame only ends the old tracks; the next one starts the new ones
             return Verdict(TELEPORT, reset, tuple(restart),
                            f"bodies {', '.join(restart)} moved for good: restarted")
+        ids = tuple(b.id for b in fr.bodies)
+        if stacked is not None and ids and len(seen) == len(ids) == len(stacked):  # all seen
+            self._last = ids, stacked, t
         return Verdict(None, reset)
+
+    def _expire(self, t: float) -> None:
+        """Forget the places not seen within 2 s of ``t``."""
+        for body_id in [b for b, p in self.places.items() if t - p.t > 2.0 or t < p.t - 2.0]:
+            del self.places[body_id]
+
+    def _moved(self, fr: Frame, t: float, centres: list[Vec | None], now: Vec) -> bool:
+        """``_places`` for the common frame, all at once: the same bodies as the previous
+        one (``_last``), all seen (``now`` (K,3) their centres), each within ``jump`` or
+        ``speed`` of its place there. True when it was that frame (the places are then
+        updated, as ``_places`` would), else False with nothing changed."""
+        last = self._last
+        if last is None:
+            return False
+        ids, before, t0 = last
+        if len(ids) != len(fr.bodies) or len(now) != len(ids) or any(
+                b.id != i for b, i in zip(fr.bodies, ids, strict=True)):
+            return False
+        d = now - before  # (K,3) m
+        dt = max(t - t0, 1e-3)
+        lim = self.limits
+        # sqrt is monotonic: the largest distance is the root of the largest d·d
+        if not math.sqrt(float(np.vecdot(d, d).max())) <= max(lim.jump, lim.speed * dt):
+            return False
+        places = self.places
+        for i, c in zip(ids, centres, strict=True):
+            place = places[i]
+            place.centre, place.t = c, t  # type: ignore[assignment]  # (all seen: not None)
+            place.moved.clear()
+        self._expire(t)
+        self._last = ids, now, t
+        return True
 
 
 def restart_frame(fr: Frame, ids: tuple[str, ...]) -> Frame:

@@ -454,20 +454,27 @@ class Tracker:
         past each slot's newest frame), the step taken, e = g h (K,J) s (for ``variance``),
         and the pose times (K,)."""
         cfg, bank = self.cfg, self.bank
-        h = np.minimum(np.maximum(target - self.tf[rows], 0.0), cfg.max_predict)
-        e = h[:, None] * self.gain_j[rows] if self.edge else h[:, None] * 1.0
-        pos = bank.x[rows] + bank.v[rows] * e[..., None]  # x + g v h
+        tf = self.tf[rows]
+        h = np.minimum(np.maximum(target - tf, 0.0), cfg.max_predict)
+        if self.edge:
+            at = self._spread(len(h))
+            e = h[at.joint] * self.gain_j[rows]
+            pos = bank.x[rows] + bank.v[rows] * e.ravel()[at.flat3]  # x + g v h
+        else:
+            e = h[:, None] * 1.0
+            pos = bank.x[rows] + bank.v[rows] * e[..., None]  # x + v h
         if self.edge and cfg.blend > 0:
             keep = np.exp(-np.maximum(now - self.blend_t[rows], 0.0) / cfg.blend)
             pos += self.blend_x[rows] * keep[:, None, None]
-        return pos, e, self.tf[rows] + h
+        return pos, e, tf + h
 
     def variance(self, rows: Rows, e: Array) -> Array:
         """The variances (K,J) m² of the positions ``pose`` gave for step ``e``:
         P_pp(h) = P_pp + 2h P_pv + h² P_vv + q h³/3."""
         bank = self.bank
-        var: Array = bank.pp[rows] + e * (2.0 * bank.pv[rows]
-                                          + e * (bank.vv[rows] + self.q * e / 3.0))
+        pv = bank.pv[rows]
+        q = self.q_t[:len(e)]  # (K,J): no broadcast
+        var: Array = bank.pp[rows] + e * ((pv + pv) + e * (bank.vv[rows] + q * e / 3.0))
         return var
 
     def sigma(self, rows: Rows) -> Array:
