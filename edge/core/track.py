@@ -43,13 +43,14 @@ JUMP_VEL = 0.01  # m²/s²: the velocity variance a body starts again with (0.1 
 class _Spread(NamedTuple):
     """Index tables that spread K bodies' values to their joints without broadcasting (a
     broadcast costs numpy several times a plain element-wise pass on arrays this small):
-    ``a[joint]`` (K,J), ``a[joint3]`` (K,J,3) and ``a[group]`` (K,G) for a (K,) array ``a``,
+    ``a[joint]`` (K,J), ``a[joint3]`` (K,J,3) and ``a[group2]`` (2,K,G) (twice (K,G)) for a
+    (K,) array ``a``,
     ``b.ravel()[flat3]`` (K,J,3) for a contiguous (K,J) array ``b``, and ``c.ravel()[flat_j]``
     (K,J) = c[:, gi] (each joint's group) for a contiguous (K,G) array ``c``."""
 
     joint: npt.NDArray[np.intp]
     joint3: npt.NDArray[np.intp]
-    group: npt.NDArray[np.intp]
+    group2: npt.NDArray[np.intp]
     flat3: npt.NDArray[np.intp]
     flat_j: npt.NDArray[np.intp]
 
@@ -88,8 +89,8 @@ class Tracker:
         self.d_last = np.zeros((slots, J, 3))
         self.t_last = np.zeros((slots, J))  # 1 where tracked in the newest frame
         self.t_prev_ = np.zeros((slots, J))  # and in the one before
-        self.g_sums = np.zeros((slots, 2, len(GROUPS)))  # (Σ num, Σ den) per slot
-        self.g_num, self.g_den = self.g_sums[:, 0], self.g_sums[:, 1]
+        self.g_sums = np.zeros((2, slots, len(GROUPS)))  # (Σ num, Σ den)
+        self.g_num, self.g_den = self.g_sums
         self.gain = np.zeros((slots, len(GROUPS)))
         # r2g and gain spread to the joints (S,J): kept beside the groups' values, so the
         # hot path reads them as views instead of gathering them every frame
@@ -215,7 +216,7 @@ class Tracker:
             body = np.arange(k, dtype=np.intp)
             tables = self._spreads[k] = _Spread(
                 np.repeat(body, J).reshape(k, J), np.repeat(body, J * 3).reshape(k, J, 3),
-                np.repeat(body, G).reshape(k, G),
+                np.tile(np.repeat(body, G).reshape(k, G), (2, 1, 1)),
                 np.repeat(np.arange(k * J, dtype=np.intp), 3).reshape(k, J, 3),
                 body[:, None] * G + self.gi)
         return tables
@@ -296,20 +297,24 @@ class Tracker:
         S = bank.pp[rows] + r2
         d2 = yy / S
         far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
-        a0 = (1.0 - np.exp(-dt / NOISE_TAU))[at.group]  # (K,G) 1 − e^(−dt/τ)
+        dt2 = dt[at.group2]  # (2,K,G) each group's dt, twice
+        a0 = 1.0 - np.exp(-dt2 / NOISE_TAU)  # 1 − e^(−dt/τ)
         use = np.where(far, 0.0, tr)  # 1 where tracked and not gated
         # the three learners' per-joint samples (6,K,J), summed per group by one product:
-        # the noise's samples and joints, the gain's (v dt)·(z − x) and |v dt|², the wander's
-        # joints (twice: the gain's pair is masked by them without a broadcast)
+        # the noise's samples and joints, the wander's joints (twice: they mask the gain's
+        # pair without a broadcast), the gain's (v dt)·(z − x) and |v dt|²
         per = np.empty((6, *d2.shape))
         d, use_n = self._noise_samples(rows, z, tr, own, per[:2])
-        per[4] = use
-        per[5] = use
-        np.multiply(smooth.dot(ahead.steps, ahead.pair), per[4:], out=per[2:4])
+        per[2] = use
+        per[3] = use
+        np.multiply(smooth.dot(ahead.steps, ahead.pair), per[2:4], out=per[4:])
         sums = per @ self.onehot  # (6,K,G)
-        self._learn_noise(rows, z, d, tr, use_n, sums[0], sums[1], a0, at)
-        self._learn_wander(rows, yy, S - r2 - w, use, dt[at.group], own_w, a0, sums[4])
-        self._learn_gain(rows, sums[2], sums[3], a0, at)
+        n = sums[1:3]  # (2,K,G) the noise's and the wander's joints per group
+        a = a0 * (n > 0)  # a group without any follows nothing
+        n = np.maximum(n, 1.0)
+        self._learn_noise(rows, z, d, tr, use_n, sums[0], n[0], a[0], at)
+        self._learn_wander(rows, yy, S - r2 - w, use, dt2[0], own_w, a[1], n[1])
+        self._learn_gain(rows, sums[4:], a0, at)
         if np.count_nonzero(far):
             # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
             # S' = S max(1, d²/gate²), so its pull k·y shrinks as 1/|y| (a glitch moves
@@ -371,24 +376,25 @@ class Tracker:
         bank.vv[rows] = vv + qd
         bank.x[rows] = x
 
-    def _learn_gain(self, rows: Rows, num: Array, den: Array, a: Array, at: _Spread) -> None:
+    def _learn_gain(self, rows: Rows, sums: Array, a: Array, at: _Spread) -> None:
         """The prediction gain per group that would have predicted the new measurements
-        best: g = Σ (v dt)·(z − x) / Σ |v dt|², over the group's tracked joints (``num``,
-        ``den`` (K,G) this frame's sums), followed with time constant ``NOISE_TAU`` (``a``
-        (K,G) = 1 − e^(−dt/τ)), within [0, 1]. Where the sensor's reading wanders more than it
-        moves (feet of a person standing) g falls to 0 and the last reading is the best guess;
+        best: g = Σ (v dt)·(z − x) / Σ |v dt|², over the group's tracked joints (``sums``
+        (2,K,G) this frame's two), followed with time constant ``NOISE_TAU`` (``a`` (2,K,G) =
+        1 − e^(−dt/τ)), within [0, 1]. Where the sensor's reading wanders more than it moves
+        (feet of a person standing) g falls to 0 and the last reading is the best guess;
         where people move it rises."""
-        gn0, gd0 = self.g_num[rows], self.g_den[rows]
-        gn = gn0 + a * (num - gn0)
-        gd = gd0 + a * (den - gd0)
-        self.g_num[rows], self.g_den[rows] = gn, gd
+        g_sums = self.g_sums[:, rows]  # (2,K,G) Σ num, Σ den
+        g_sums += a * (sums - g_sums)
+        gain = self.gain[rows]
+        gn, gd = g_sums
         g = np.minimum(np.maximum(gn / np.maximum(gd, 1e-30), GAIN_MIN), 1.0)  # clip
-        gain = np.where(gd > 1e-12, g, self.gain[rows])
-        self.gain[rows] = gain
+        np.copyto(gain, g, where=gd > 1e-12)  # (none learned yet: the gain stands)
+        if not isinstance(rows, slice):  # an index array gathered copies: write them back
+            self.g_sums[:, rows], self.gain[rows] = g_sums, gain
         self.gain_j[rows] = gain.ravel()[at.flat_j]
 
     def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: Array, dt: Array,
-                      own: Array, a0: Array, n: Array) -> None:
+                      own: Array, a: Array, n: Array) -> None:
         """How fast the readings wander beyond the motion model, per group (covariance
         matching): for a filter that fits its data E[|y|²/3] = P⁻ + r², so the excess
         |y|²/3 − r² − P⁻(without wander) over dt is a sample of the wander rate, m²/s,
@@ -396,14 +402,13 @@ class Tracker:
         of a joint drifts by centimetres over seconds, slowly enough that the withheld frame
         shares it: the filter must follow it, not average it away. ``yy`` (K,J) is |y|²,
         ``use`` (K,J) 1 at the joints that count, ``own`` (K,J) the current wander over dt,
-        ``dt`` and ``a0`` (K,G) dt and 1 − e^(−dt/τ), ``n`` (K,G) the joints of ``use`` per
-        group."""
+        ``dt`` (K,G), ``a`` (K,G) 1 − e^(−dt/τ) where the group has joints in ``use`` (else 0),
+        ``n`` (K,G) how many (at least 1)."""
         wg = self.wg[rows]
         r2 = self.r2j[rows]
         excess = yy * (1.0 / 3.0) - r2 - prior
         sample = np.minimum(np.maximum(excess, 0.0), CLIP * np.maximum(own, r2)) * use
-        mean = (sample @ self.onehot) / np.maximum(n, 1.0) / dt
-        a = a0 * (n > 0)
+        mean = (sample @ self.onehot) / n / dt
         wg += a * (mean - wg)
         self.wg[rows] = np.minimum(wg, WANDER_MAX)
 
@@ -422,20 +427,19 @@ class Tracker:
         return d, use
 
     def _learn_noise(self, rows: Rows, z: Array, d: Array, tracked: Array,
-                     use: Array, sums: Array, n: Array, a0: Array,
+                     use: Array, sums: Array, n: Array, a: Array,
                      at: _Spread) -> None:
         """The white part of the measurement noise, per group, from the steps between
         measurements: for a reading that is motion (or slow wander) plus white noise of
         variance r² per axis, two successive steps d_k = z_k − z_{k−1} share one noise sample
         with opposite signs, so E[d_k · d_{k−1}] = −3 r² + (motion, which only raises it):
         r² ≈ −mean(d_k · d_{k−1})/3 over the group's joints tracked in all three frames,
-        followed with time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` r²; ``a0``
-        (K,G) = 1 − e^(−dt/τ)). Motion makes it err low, towards following the sensor, never
-        towards lag. ``d``, ``use`` and ``sums``, ``n`` (K,G) (the samples' sums and their
-        joints per group) from ``_noise_samples``."""
+        followed with time constant ``NOISE_TAU`` (each sample clipped to ``CLIP`` r²; ``a``
+        (K,G) = 1 − e^(−dt/τ) where the group has samples, else 0). Motion makes it err low,
+        towards following the sensor, never towards lag. ``d``, ``use`` and ``sums``, ``n``
+        (K,G) (the samples' sums and how many, at least 1) from ``_noise_samples``."""
         r2g = self.r2g[rows]  # (K,G)
-        a = a0 * (n > 0)
-        r2g += a * (sums / np.maximum(n, 1.0) - r2g)
+        r2g += a * (sums / n - r2g)
         r2g = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
         self.r2g[rows] = r2g
         self.r2j[rows] = r2g.ravel()[at.flat_j]
