@@ -371,9 +371,14 @@ class Tracker:
         qd = q * e
         qde = qd * e
         ev = e * vv
-        bank.pp[rows] = pp + e * ((pv + pv) + ev) + qde * e / 3.0 + w  # (pv + pv: 2 P_pv)
-        bank.pv[rows] = pv + ev + 0.5 * qde
-        bank.vv[rows] = vv + qd
+        pp += e * ((pv + pv) + ev)  # + 2 dt P_pv + dt² P_vv (pv + pv: 2 P_pv)
+        pp += qde * e / 3.0  # + q dt³/3
+        pp += w
+        pv += ev  # + dt P_vv
+        pv += 0.5 * qde  # + q dt²/2
+        vv += qd  # + q dt
+        if not isinstance(rows, slice):  # an index array gathered copies: write them back
+            bank.pp[rows], bank.pv[rows], bank.vv[rows] = pp, pv, vv
         bank.x[rows] = x
 
     def _learn_gain(self, rows: Rows, sums: Array, a: Array, at: _Spread) -> None:
@@ -385,13 +390,15 @@ class Tracker:
         where people move it rises."""
         g_sums = self.g_sums[:, rows]  # (2,K,G) Σ num, Σ den
         g_sums += a * (sums - g_sums)
-        gain = self.gain[rows]
-        gn, gd = g_sums
+        if not isinstance(rows, slice):  # an index array gathered a copy: write it back
+            self.g_sums[:, rows] = g_sums
+        gn, gd = g_sums[0], g_sums[1]
         g = np.minimum(np.maximum(gn / np.maximum(gd, 1e-30), GAIN_MIN), 1.0)  # clip
-        np.copyto(gain, g, where=gd > 1e-12)  # (none learned yet: the gain stands)
-        if not isinstance(rows, slice):  # an index array gathered copies: write them back
-            self.g_sums[:, rows], self.gain[rows] = g_sums, gain
-        self.gain_j[rows] = gain.ravel()[at.flat_j]
+        learned = gd > 1e-12  # (elsewhere nothing is learned yet: the gain stands)
+        if np.count_nonzero(learned) < learned.size:
+            g = np.where(learned, g, self.gain[rows])
+        self.gain[rows] = g
+        self.gain_j[rows] = g.ravel()[at.flat_j]
 
     def _learn_wander(self, rows: Rows, yy: Array, prior: Array, use: Array, dt: Array,
                       own: Array, a: Array, n: Array) -> None:
@@ -410,7 +417,9 @@ class Tracker:
         sample = np.minimum(np.maximum(excess, 0.0), CLIP * np.maximum(own, r2)) * use
         mean = (sample @ self.onehot) / n / dt
         wg += a * (mean - wg)
-        self.wg[rows] = np.minimum(wg, WANDER_MAX)
+        np.minimum(wg, WANDER_MAX, out=wg)
+        if not isinstance(rows, slice):  # an index array gathered a copy: write it back
+            self.wg[rows] = wg
 
     def _noise_samples(self, rows: Rows, z: Array, tracked: Array, own: Array, out: Array
                        ) -> tuple[Array, Array]:
@@ -440,8 +449,9 @@ class Tracker:
         (K,G) (the samples' sums and how many, at least 1) from ``_noise_samples``."""
         r2g = self.r2g[rows]  # (K,G)
         r2g += a * (sums / n - r2g)
-        r2g = np.minimum(np.maximum(r2g, NOISE_MIN**2), NOISE_MAX**2)
-        self.r2g[rows] = r2g
+        np.minimum(np.maximum(r2g, NOISE_MIN**2, out=r2g), NOISE_MAX**2, out=r2g)
+        if not isinstance(rows, slice):  # an index array gathered a copy: write it back
+            self.r2g[rows] = r2g
         self.r2j[rows] = r2g.ravel()[at.flat_j]
         self.z_last[rows] = z
         # the step, for the next frame's samples: those of a joint not in ``use`` are masked
