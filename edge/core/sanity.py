@@ -109,6 +109,8 @@ def _centres(bodies: tuple[Body, ...]) -> tuple[list[Vec | None], float, Vec] | 
     # (K,3): the same sums, in the same order, as each body's ``mean`` (which is this sum
     # divided by the count), without mean's own bookkeeping
     means = np.add.reduce(stacked, axis=1) / stacked.shape[1]
+    if len(xyz) == len(bodies):  # every body has one: its row
+        return list(means), float(np.abs(stacked).max()), means
     k = 0
     for i, b in enumerate(bodies):
         if b.xyz is not None and len(b.xyz):
