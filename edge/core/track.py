@@ -42,11 +42,11 @@ JUMP_VEL = 0.01  # m²/s²: the velocity variance a body starts again with (0.1 
 
 class _Spread(NamedTuple):
     """Index tables that spread K bodies' values to their joints without broadcasting (a
-    broadcast costs numpy several times a plain element-wise pass on arrays this small):
-    ``a[joint]`` (K,J), ``a[joint3]`` (K,J,3) and ``a[group2]`` (2,K,G) (twice (K,G)) for a
-    (K,) array ``a``,
-    ``b.ravel()[flat3]`` (K,J,3) for a contiguous (K,J) array ``b``, and ``c.ravel()[flat_j]``
-    (K,J) = c[:, gi] (each joint's group) for a contiguous (K,G) array ``c``."""
+    broadcast, or a gather along a second axis, costs numpy several times a plain
+    element-wise pass on arrays this small): ``a[joint]`` (K,J), ``a[joint3]`` (K,J,3) and
+    ``a[group2]`` (2,K,G) (twice (K,G)) for a (K,) array ``a``; ``b.ravel()[flat3]`` (K,J,3)
+    for a contiguous (K,J) array ``b``; ``c.ravel()[flat_j]`` (K,J) = ``c[:, gi]`` (each
+    joint's group's value) for a contiguous (K,G) array ``c``."""
 
     joint: npt.NDArray[np.intp]
     joint3: npt.NDArray[np.intp]
@@ -298,7 +298,7 @@ class Tracker:
         d2 = yy / S
         far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
         dt2 = dt[at.group2]  # (2,K,G) each group's dt, twice
-        a0 = 1.0 - np.exp(-dt2 / NOISE_TAU)  # 1 − e^(−dt/τ)
+        a0 = 1.0 - np.exp(dt2 / -NOISE_TAU)  # 1 − e^(−dt/τ)
         use = np.where(far, 0.0, tr)  # 1 where tracked and not gated
         # the three learners' per-joint samples (6,K,J), summed per group by one product:
         # the noise's samples and joints, the wander's joints (twice: they mask the gain's
