@@ -102,21 +102,23 @@ def _centres(bodies: tuple[Body, ...]) -> tuple[list[Vec | None], float, Vec] | 
     if not xyz:
         return out, 0.0, np.zeros((0, 3))
     shape = xyz[0].shape
-    if len(shape) != 2 or any(a.shape != shape for a in xyz):
+    if len(shape) != 2 or [a.shape for a in xyz].count(shape) != len(xyz):
         return None
     # (K,J,3) as np.stack makes it (one concatenate, without stack's per-array views)
     stacked = np.concatenate(xyz, dtype=np.float64).reshape(len(xyz), *shape)
     # (K,3): the same sums, in the same order, as each body's ``mean`` (which is this sum
     # divided by the count), without mean's own bookkeeping
     means = np.add.reduce(stacked, axis=1) / stacked.shape[1]
+    # the largest |coordinate| (ndarray.max's reduction, without its Python wrapper)
+    largest = float(np.maximum.reduce(np.abs(stacked), axis=None))
     if len(xyz) == len(bodies):  # every body has one: its row
-        return list(means), float(np.abs(stacked).max()), means
+        return list(means), largest, means
     k = 0
     for i, b in enumerate(bodies):
         if b.xyz is not None and len(b.xyz):
             out[i] = means[k]
             k += 1
-    return out, float(np.abs(stacked).max()), means
+    return out, largest, means
 
 
 class Tracker:
@@ -131,7 +133,7 @@ class Tracker:
         # the previous frame's ids and centres (K,3), when every one of its bodies has its
         # place from it and nothing else changed ``places`` since: the next frame of the same
         # bodies is checked all at once (``_moved``)
-        self._last: tuple[tuple[str, ...], Vec, float] | None = None
+        self._last: tuple[list[str], Vec, float] | None = None
 
     def reference(self) -> float | None:
         """The sensor's clock offset (t − arrival) from its recent accepted frames: their
@@ -231,7 +233,7 @@ class Tracker:
         if restart:  # this frame only ends the old tracks; the next one starts the new ones
             return Verdict(TELEPORT, reset, tuple(restart),
                            f"bodies {', '.join(restart)} moved for good: restarted")
-        ids = tuple(b.id for b in fr.bodies)
+        ids = [b.id for b in fr.bodies]
         if stacked is not None and ids and len(seen) == len(ids) == len(stacked):  # all seen
             self._last = ids, stacked, t
         return Verdict(None, reset)
@@ -250,14 +252,14 @@ class Tracker:
         if last is None:
             return False
         ids, before, t0 = last
-        if len(ids) != len(fr.bodies) or len(now) != len(ids) or any(
-                b.id != i for b, i in zip(fr.bodies, ids, strict=True)):
+        if len(now) != len(ids) or [b.id for b in fr.bodies] != ids:
             return False
         d = now - before  # (K,3) m
         dt = max(t - t0, 1e-3)
         lim = self.limits
         # sqrt is monotonic: the largest distance is the root of the largest d·d
-        if not math.sqrt(float(np.vecdot(d, d).max())) <= max(lim.jump, lim.speed * dt):
+        far = float(np.maximum.reduce(np.vecdot(d, d)))  # (m²) the largest d·d
+        if not math.sqrt(far) <= max(lim.jump, lim.speed * dt):
             return False
         places = self.places
         for i, c in zip(ids, centres, strict=True):
