@@ -297,9 +297,10 @@ class Tracker:
         S = bank.pp[rows] + r2
         d2 = yy / S
         far = d2 > self.gate2 if cfg.gate > 0 else np.zeros(d2.shape, bool)
+        gated = np.count_nonzero(far)  # (rare: the gate is many σ wide)
         dt2 = dt[at.group2]  # (2,K,G) each group's dt, twice
         a0 = 1.0 - np.exp(dt2 / -NOISE_TAU)  # 1 − e^(−dt/τ)
-        use = np.where(far, 0.0, tr)  # 1 where tracked and not gated
+        use = np.where(far, 0.0, tr) if gated else tr  # 1 where tracked and not gated
         # the three learners' per-joint samples (6,K,J), summed per group by one product:
         # the noise's samples and joints, the wander's joints (twice: they mask the gain's
         # pair without a broadcast), the gain's (v dt)·(z − x) and |v dt|²
@@ -310,12 +311,14 @@ class Tracker:
         np.multiply(smooth.dot(ahead.steps, ahead.pair), per[2:4], out=per[4:])
         sums = per @ self.onehot  # (6,K,G)
         n = sums[1:3]  # (2,K,G) the noise's and the wander's joints per group
-        a = a0 * (n > 0)  # a group without any follows nothing
-        n = np.maximum(n, 1.0)
+        a = a0
+        if np.count_nonzero(n) < n.size:  # a group without any follows nothing
+            a = a0 * (n > 0)
+            n = np.maximum(n, 1.0)
         self._learn_noise(rows, z, d, tr, use_n, sums[0], n[0], a[0], at)
         self._learn_wander(rows, yy, S - r2 - w, use, dt2[0], own_w, a[1], n[1])
         self._learn_gain(rows, sums[4:], a0, at)
-        if np.count_nonzero(far):
+        if gated:
             # soft gate: an innovation beyond ``gate`` σ counts as that much noisier,
             # S' = S max(1, d²/gate²), so its pull k·y shrinks as 1/|y| (a glitch moves
             # nothing, a real move is taken up over a few frames as the prediction grows
