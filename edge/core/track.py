@@ -185,12 +185,12 @@ class Tracker:
             if np.count_nonzero(new) == new.size:
                 return state
             old = ~new
-            rows, z, r2, part = smooth.index(rows)[old], z[old], r2[old], state[old].copy()
+            rows, z, r2, part = smooth.index(rows)[old], z[old], r2[old], state[old]
             seen, code = seen[old], code[old]
             own = None if own is None else own[old]
         else:
             old = None
-            part = state.copy()
+            part = state  # (the states change only where the gate refuses: copied then)
         if self.edge:
             assert own is not None
             if ahead is None:
@@ -324,6 +324,7 @@ class Tracker:
             # nothing, a real move is taken up over a few frames as the prediction grows
             # uncertain); joints pulled less than a quarter of the way are shown as estimated
             S = S * np.maximum(d2 * (1.0 / self.gate2), 1.0)
+            part = part.copy()
             part[d2 > 4.0 * self.gate2] = E
         if cfg.gate > 0:
             # a jump far beyond the noise is followed but not extrapolated: the velocity takes
