@@ -15,9 +15,9 @@ No I/O, no clocks, no logging.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cache
+from math import atan2, cos, pi, sin, sqrt
 
 import numpy as np
 import numpy.typing as npt
@@ -37,7 +37,7 @@ _LIMB_GROUPS = ("arm", "hand", "leg", "foot")
 
 def bone_vectors(xyz: Array, topo: Topology) -> Array:
     """(K,J,3) positions → (K,B,3) bone vectors, child minus parent."""
-    return xyz[:, topo.child_sel] - np.take(xyz, topo.bone_parent, axis=1)
+    return xyz[:, topo.child_sel] - xyz.take(topo.bone_parent, axis=1)
 
 
 def lengths(bones: Array) -> Array:
@@ -99,7 +99,12 @@ class Tables:
         bone_of: (J,) the bone ending at each joint (-1 for the root).
         depth_of: (J,J) float, depth + 1 of ``a`` where ``a`` is ``j`` or lies on root → j, else 0.
         path: (J,B) float, as ``Topology.path``.
-        hips: (left bone, right bone) indices of the bones root → hip.
+        hips: (left bone, right bone) indices of the bones root → hip; ``hip_bones`` the same
+            as an index array.
+        ends: (4,) the body frame's joints (origin, up, left hip, right hip), ``frame_joints``.
+        lead_b, lead_a: (P,) the pairs (bone b, a ``leads`` bone a above it): the bones whose
+            swing may turn b when b is hidden. ``lead_pair`` (B,B+1) the pair of (b, a), 0 where
+            (b, a) is no pair (a = -1, the last column: the root).
         mirror: (B,) each bone's left/right twin (itself for bones on the midline).
         leads: (B+1,) bones long and steady enough to carry hidden bones below them with
             their swing: upper arms, forearms, thighs, shins (a hand bone is too short and
@@ -117,6 +122,11 @@ class Tables:
     mirror: npt.NDArray[np.intp]
     leads: Mask
     bones: npt.NDArray[np.intp]
+    hip_bones: npt.NDArray[np.intp]
+    ends: npt.NDArray[np.intp]
+    lead_b: npt.NDArray[np.intp]
+    lead_a: npt.NDArray[np.intp]
+    lead_pair: npt.NDArray[np.intp]
 
     @property
     def n_bones(self) -> int:
@@ -142,9 +152,22 @@ def tables(topo: Topology) -> Tables:
     mirror = bone_of[np.array(twin)[topo.bone_child]]
     leads = np.array([topo.group[c] in ("arm", "leg") for c in topo.bone_child.tolist()]
                      + [False])
+    above = parent_bone(topo)
+    pairs = []  # (b, a) for every leads bone a on the chain above bone b
+    for b in range(topo.n_bones):
+        a = int(above[b])
+        while a >= 0:
+            if leads[a]:
+                pairs.append((b, a))
+            a = int(above[a])
+    lead_b, lead_a = np.array(pairs, dtype=np.intp).reshape(-1, 2).T
+    lead_pair = np.zeros((topo.n_bones, topo.n_bones + 1), dtype=np.intp)
+    lead_pair[lead_b, lead_a] = np.arange(len(pairs))
     return Tables(topo.bone_child, topo.child_sel, topo.bone_parent, bone_of, depth_of,
                   np.ascontiguousarray(topo.path), (int(bone_of[left]), int(bone_of[right])),
-                  mirror, leads, np.arange(topo.n_bones)[None])
+                  mirror, leads, np.arange(topo.n_bones)[None],
+                  np.array([bone_of[left], bone_of[right]]), np.array(topo.frame_joints),
+                  lead_b.copy(), lead_a.copy(), lead_pair)
 
 
 def with_mirror(L: Array, n: Array, body_dir: Array, known: Mask, tb: Tables,
@@ -204,11 +227,8 @@ def body_axes(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known
     the body frame, ``hip_dir`` (K,2,3) for the left and right hip bones:
     x = d cos α + (y × d) sin α. Where the spine or both hips are not tracked, ``prev`` stands.
     """
-    if len(xyz) == 1:
-        return body_axes_one(xyz[0], state[0], hip_dir[0], hip_known[0], prev, topo)
     if len(xyz) <= ONE_BY_ONE:  # a few bodies: plain floats body by body cost less
-        return np.concatenate([body_axes_one(xyz[k], state[k], hip_dir[k], hip_known[k],
-                                             prev[k:k + 1], topo) for k in range(len(xyz))])
+        return _axes_floats(xyz, state, hip_dir, hip_known, prev, topo)
     ends = list(topo.frame_joints)  # origin, up, left hip, right hip
     P = xyz[:, ends]  # (K,4,3)
     tracked = state[:, ends] == T  # (K,4)
@@ -246,39 +266,62 @@ def _cross(a: Array, b: Array) -> Array:
 
 def body_axes_one(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known: Mask,
                   prev: Array, topo: Topology) -> Array:
-    """``body_axes`` for one body (``xyz (J,3)``, ``hip_dir (2,3)``, ``prev (1,3,3)``) in plain
-    floats: the same maths, a fraction of the calls."""
-    ends = topo.frame_joints
-    so, su, sl, sr = state[list(ends)].tolist()
-    if so != T or su != T or T not in (sl, sr):
-        return prev
-    po, pu, pl, pr = xyz[list(ends)].tolist()
-    y0, y1, y2 = pu[0] - po[0], pu[1] - po[1], pu[2] - po[2]
-    s = 1.0 / max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), 1e-9)
-    y0, y1, y2 = y0 * s, y1 * s, y2 * s
-    hd, hk = hip_dir.tolist(), hip_known.tolist()
-    x0 = x1 = x2 = 0.0
-    for side, p, seen, sign in ((0, pl, sl == T, -1.0), (1, pr, sr == T, 1.0)):
-        if not seen:
+    """``body_axes`` for one body (``xyz (J,3)``, ``hip_dir (2,3)``, ``prev (1,3,3)``); ``prev``
+    itself where it stands."""
+    return _axes_floats(xyz[None], state[None], hip_dir[None], hip_known[None], prev, topo)
+
+
+def _axes_floats(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known: Mask,
+                 prev: Array, topo: Topology) -> Array:
+    """``body_axes`` for a few bodies in plain floats: the same maths, a fraction of the calls
+    (the frame joints read out once, body by body in floats, the rotations made an array once).
+    ``prev`` itself where it stands for every body."""
+    ends = tables(topo).ends
+    rots: list[tuple[float, ...] | None] = []
+    for (po, pu, pl, pr), (so, su, sl, sr), (hl, hr), (kl, kr) in zip(
+            xyz.take(ends, axis=1).tolist(), (state.take(ends, axis=1) == T).tolist(),
+            hip_dir.tolist(), hip_known.tolist(), strict=True):
+        if not (so and su and (sl or sr)):  # no spine, or no hip: as before
+            rots.append(None)
             continue
-        d0, d1, d2 = p[0] - po[0], p[1] - po[1], p[2] - po[2]
-        k = d0 * y0 + d1 * y1 + d2 * y2
-        d0, d1, d2 = d0 - k * y0, d1 - k * y1, d2 - k * y2  # the part ⟂ y
-        s = 1.0 / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), 1e-9)
-        d0, d1, d2 = d0 * s, d1 * s, d2 * s
-        a = math.atan2(hd[side][2], hd[side][0]) if hk[side] else (0.0 if sign > 0 else math.pi)
-        c, sn = math.cos(a), math.sin(a)
-        # x += d cos α + (y × d) sin α
-        x0 += d0 * c + (y1 * d2 - y2 * d1) * sn
-        x1 += d1 * c + (y2 * d0 - y0 * d2) * sn
-        x2 += d2 * c + (y0 * d1 - y1 * d0) * sn
-    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
-    if nx < 0.5:
+        o0, o1, o2 = po
+        y0, y1, y2 = pu[0] - o0, pu[1] - o1, pu[2] - o2
+        n = sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+        s = 1.0 / (1e-9 if n < 1e-9 else n)
+        y0, y1, y2 = y0 * s, y1 * s, y2 * s
+        x0 = x1 = x2 = 0.0
+        # each tracked hip: its direction learned (α from the hip bone), or along ∓x before
+        for p, seen, h, taught, a0 in ((pl, sl, hl, kl, pi), (pr, sr, hr, kr, 0.0)):
+            if not seen:
+                continue
+            d0, d1, d2 = p[0] - o0, p[1] - o1, p[2] - o2
+            k = d0 * y0 + d1 * y1 + d2 * y2
+            d0, d1, d2 = d0 - k * y0, d1 - k * y1, d2 - k * y2  # the part ⟂ y
+            n = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            s = 1.0 / (1e-9 if n < 1e-9 else n)
+            d0, d1, d2 = d0 * s, d1 * s, d2 * s
+            a = atan2(h[2], h[0]) if taught else a0
+            c, sn = cos(a), sin(a)
+            # x += d cos α + (y × d) sin α
+            x0 += d0 * c + (y1 * d2 - y2 * d1) * sn
+            x1 += d1 * c + (y2 * d0 - y0 * d2) * sn
+            x2 += d2 * c + (y0 * d1 - y1 * d0) * sn
+        nx = sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        if nx < 0.5:  # the hips' estimates of x cancel: as before
+            rots.append(None)
+            continue
+        x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+        rots.append((x0, y0, x1 * y2 - x2 * y1,
+                     x1, y1, x2 * y0 - x0 * y2,
+                     x2, y2, x0 * y1 - x1 * y0))  # row by row; columns x, y, z = x × y
+    if None not in rots:
+        return np.array(rots).reshape(-1, 3, 3)
+    got = [k for k, r in enumerate(rots) if r is not None]
+    if not got:
         return prev
-    x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
-    return np.array([[[x0, y0, x1 * y2 - x2 * y1],
-                      [x1, y1, x2 * y0 - x0 * y2],
-                      [x2, y2, x0 * y1 - x1 * y0]]])  # columns x, y, z = x × y
+    out = prev.copy()
+    out[got] = np.array([rots[k] for k in got]).reshape(-1, 3, 3)
+    return out
 
 
 def anchors(hidden: Mask, tb: Tables) -> npt.NDArray[np.intp]:
