@@ -17,6 +17,7 @@ import numpy.typing as npt
 
 from edge import config
 from edge.core import correct, smooth
+from edge.core.fit import LOOSE
 from edge.core.frame import E, F, N, T
 from edge.core.topology import Topology
 
@@ -45,13 +46,16 @@ class Proportions:
         self.first = np.full((slots, B, cfg.bone_samples), np.inf)
         self.rot = np.broadcast_to(np.eye(3), (slots, 3, 3)).copy()
         self.body_dir = np.zeros((slots, B, 3))
-        self.snap = np.zeros((slots, B, B, 3))  # every bone's direction when each was seen
+        # snap[r, p]: lead bone tb.lead_a[p]'s direction when bone tb.lead_b[p] was last seen
+        self.snap = np.zeros((slots, len(self.tb.lead_b), 3))
         self.known = np.zeros((slots, B), dtype=bool)
+        self._held: tuple[Rows, Array, Array] | None = None  # held()'s last answer
         self.configure(cfg)
 
     def configure(self, cfg: config.Pipeline) -> None:
         self.cfg = cfg
         self.alpha = 1.0 - 0.5 ** ((1.0 / 30.0) / cfg.bone_halflife)
+        self._held = None
 
     def reset(self, row: int) -> None:
         """Forget slot ``row`` (a new body takes it)."""
@@ -60,67 +64,95 @@ class Proportions:
         self.first[row] = np.inf
         self.rot[row] = np.eye(3)
         self.known[row] = False
+        self._held = None
 
     def held(self, rows: Rows) -> tuple[Array, Array]:
         """What the output holds each bone to: (length (K,B) m, tolerance σ (K,B) m).
 
         A bone never seen takes its twin's length once the twin has ``TRUST`` samples; one with
         neither is not held (σ = ``fit.LOOSE``); the tolerance is ``bone_tolerance`` of the
-        length."""
-        from edge.core.fit import LOOSE
-
+        length. The answer stands until the next ``correct``, ``reset`` or ``configure`` (the
+        output ticks faster than frames come): do not write into it."""
+        last = self._held
+        if last is not None and isinstance(rows, slice) and last[0] == rows:
+            return last[1], last[2]
         L, n = self.length[rows], self.seen[rows]
-        if n.min() > 0:  # every bone has its own length
-            return L, np.where(L > 0, self.cfg.bone_tolerance * L, LOOSE)
-        m = self.tb.mirror
-        twin = (n[:, m] >= TRUST) & (n <= 0)
-        L = np.where(twin, L[:, m], L)
-        has = (n > 0) | twin
-        sigma = self.cfg.bone_tolerance * L
-        return L, np.where(has & (L > 0), sigma, LOOSE)
+        if np.count_nonzero(n) == n.size:  # every bone has its own length (n ≥ 0: a count)
+            sigma = self.cfg.bone_tolerance * L
+            if np.count_nonzero(L > 0) < L.size:
+                sigma = np.where(L > 0, sigma, LOOSE)
+        else:
+            m = self.tb.mirror
+            twin = (n[:, m] >= TRUST) & (n <= 0)
+            L = np.where(twin, L[:, m], L)
+            has = (n > 0) | twin
+            sigma = np.where(has & (L > 0), self.cfg.bone_tolerance * L, LOOSE)
+        if isinstance(rows, slice):
+            self._held = rows, L, sigma
+        return L, sigma
 
     def correct(self, rows: Rows, xyz: Array, st: npt.NDArray[np.int8]
                 ) -> tuple[Array, npt.NDArray[np.int8]]:
         """Learn from the K bodies of one frame; return positions to filter and states."""
-        tb, cfg, topo = self.tb, self.cfg, self.topo
+        tb, cfg = self.tb, self.cfg
         child = tb.child_sel
-        bones = correct.bone_vectors(xyz, topo)
+        view = isinstance(rows, slice)  # the slots' rows are views: updated in place
+        self._held = None
+        bones = correct.bone_vectors(xyz, self.topo)
         length = correct.lengths(bones)
-        sc, sp = st[:, child], np.take(st, tb.parent, axis=1)  # the states at both ends
-        both = (sc == T) & (sp == T)
+        seen, tracked = st > N, st == T  # (K,J), then at both ends of each bone (K,B):
+        use = seen[:, child] & seen.take(tb.parent, axis=1)
+        both = tracked[:, child] & tracked.take(tb.parent, axis=1)
         # 1. bone lengths, learned where both ends are seen (tracked or inferred, not bunched)
-        use = (sc > N) & (sp > N)
-        use &= (length > MIN_BONE) & (length < self.max_bone)
+        use &= length > MIN_BONE
+        use &= length < self.max_bone
         L0, n0 = self.length[rows], self.seen[rows].copy()  # n0: before this frame
         first = self.first[rows]
         L, n = correct.learn_lengths(L0, n0, first, length, use, self.alpha, OUTLIER)
-        self.length[rows], self.seen[rows], self.first[rows] = L, n, first
+        self.length[rows], self.seen[rows] = L, n
+        if not view:
+            self.first[rows] = first
         # 2. the body frame, and each tracked bone's direction in it: u = Rᵀ d (row form)
-        rot = correct.body_axes(xyz, st, self.body_dir[rows][:, tb.hips],
-                                self.known[rows][:, tb.hips], self.rot[rows], topo)
+        hips = tb.hip_bones
+        rot = correct.body_axes(xyz, st, self.body_dir[rows].take(hips, axis=1),
+                                self.known[rows].take(hips, axis=1), self.rot[rows], self.topo)
         self.rot[rows] = rot
         u_now = np.matmul(bones, rot)
         u_now /= np.maximum(length, 1e-9)[..., None]
-        body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
-        # every bone's direction as this one is seen: snap[r, b] = u_now[k] where both[k, b]
-        if isinstance(rows, slice):
-            np.copyto(self.snap[rows], u_now[:, None], where=both[:, :, None, None])
+        if view:  # body_dir = u_now where tracked, else as before; known: ever tracked
+            body_dir, known = self.body_dir[rows], self.known[rows]
+            np.copyto(body_dir, u_now, where=both[..., None])
+            known |= both
         else:
-            k, b = np.nonzero(both)
-            self.snap[rows[k], b] = u_now[k]
-        known = self.known[rows] | both
-        self.body_dir[rows], self.known[rows] = body_dir, known
+            body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
+            known = self.known[rows] | both
+            self.body_dir[rows], self.known[rows] = body_dir, known
+        # the lead bones' directions as each bone below them is seen: snap[r, p] = u_now[k, a]
+        # where both[k, b] for the pairs p = (b, a)
+        now = both.take(tb.lead_b, axis=1)[..., None]
+        if view:
+            np.copyto(self.snap[rows], u_now.take(tb.lead_a, axis=1), where=now)
+        else:
+            self.snap[rows] = np.where(now, u_now.take(tb.lead_a, axis=1), self.snap[rows])
         # 3. states: fitted (F) where a tracked bone's measured length is off by more than the
         # paper's tolerance; estimated (E) where a joint is not tracked and can be rebuilt
         out = st.copy()
-        sub = out[:, child]
-        sub[both & (n0 > 0) & (np.abs(length - L) > cfg.tolerance * L)] = F
-        Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
-        hid = (sc == N) & known_h & has
-        if np.count_nonzero(hid):
-            xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
-            sub[hid] = E
-        out[:, child] = sub
+        off = both & (np.abs(length - L) > cfg.tolerance * L)
+        if np.count_nonzero(n0) < n0.size:  # only bones that had a length before this frame
+            off &= n0 > 0
+        hid = None
+        if np.count_nonzero(seen) < seen.size:  # a joint not tracked (N) may be rebuilt
+            Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
+            hid = (st[:, child] == N) & known_h & has
+            if not np.count_nonzero(hid):
+                hid = None
+        if hid is not None or np.count_nonzero(off):
+            sub = out[:, child]
+            sub[off] = F
+            if hid is not None:
+                xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
+                sub[hid] = E
+            out[:, child] = sub
         return xyz, out
 
     def _estimate(self, rows: Rows, xyz: Array, hid: Mask, u_now: Array, body_dir: Array,
@@ -138,7 +170,8 @@ class Proportions:
         ok = tb.leads[ab] & hid & known[k, ab] & ~hidden[k, tb.parent[ab]]
         u = body_dir
         if np.count_nonzero(ok):
-            then = self.snap[rows][k, tb.bones, ab]  # the anchor bone when this one was seen
+            # the anchor bone when this one was seen
+            then = self.snap[rows][k, tb.lead_pair[tb.bones, ab]]
             u = np.where(ok[..., None], correct.swing(then, u_now[k, ab], u), u)
         est = np.matmul(u, np.swapaxes(rot, -1, -2))  # d = R u
         est *= L[..., None]
