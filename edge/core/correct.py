@@ -104,7 +104,8 @@ class Tables:
         ends: (4,) the body frame's joints (origin, up, left hip, right hip), ``frame_joints``.
         lead_b, lead_a: (P,) the pairs (bone b, a ``leads`` bone a above it): the bones whose
             swing may turn b when b is hidden. ``lead_pair`` (B,B+1) the pair of (b, a), 0 where
-            (b, a) is no pair (a = -1, the last column: the root).
+            (b, a) is no pair (a = -1, the last column: the root). ``dir_from`` (B+P,) every
+            bone then each pair's a, ``dir_from_seen`` every bone then each pair's b.
         mirror: (B,) each bone's left/right twin (itself for bones on the midline).
         leads: (B+1,) bones long and steady enough to carry hidden bones below them with
             their swing: upper arms, forearms, thighs, shins (a hand bone is too short and
@@ -127,6 +128,8 @@ class Tables:
     lead_b: npt.NDArray[np.intp]
     lead_a: npt.NDArray[np.intp]
     lead_pair: npt.NDArray[np.intp]
+    dir_from: npt.NDArray[np.intp]
+    dir_from_seen: npt.NDArray[np.intp]
 
     @property
     def n_bones(self) -> int:
@@ -167,7 +170,9 @@ def tables(topo: Topology) -> Tables:
                   np.ascontiguousarray(topo.path), (int(bone_of[left]), int(bone_of[right])),
                   mirror, leads, np.arange(topo.n_bones)[None],
                   np.array([bone_of[left], bone_of[right]]), np.array(topo.frame_joints),
-                  lead_b.copy(), lead_a.copy(), lead_pair)
+                  lead_b.copy(), lead_a.copy(), lead_pair,
+                  np.concatenate([np.arange(topo.n_bones), lead_a]),
+                  np.concatenate([np.arange(topo.n_bones), lead_b]))
 
 
 def with_mirror(L: Array, n: Array, body_dir: Array, known: Mask, tb: Tables,
@@ -197,24 +202,36 @@ def learn_lengths(L: Array, n: Array, first: Array, length: Array, use: Mask, ra
     L = L + rate · clip(ℓ − L, ±outlier·L). ``first`` is updated in place (unfilled slots hold
     +∞); ``n`` counts samples. Returns new (L, n).
     """
+    L, n = L.copy(), n.copy()
+    learn_lengths_into(L, n, first, length, use, rate, outlier)
+    return L, n
+
+
+def learn_lengths_into(L: Array, n: Array, first: Array, length: Array, use: Mask, rate: float,
+                       outlier: float = 0.2) -> None:
+    """``learn_lengths`` updating ``L``, ``n`` and ``first`` in place."""
     W = first.shape[-1]
     early = n < W
     if np.count_nonzero(early):
-        add = use & early
-        k, b = np.nonzero(add)
-        first[k, b, n[k, b].astype(np.intp)] = length[k, b]
-        n = n + add
+        k, b = np.nonzero(use & early)
         if len(k):  # only the bones that took a sample change their median
+            first[k, b, n[k, b].astype(np.intp)] = length[k, b]
+            n[k, b] += 1.0
             srt = np.sort(first[k, b], axis=-1)
             mid = ((np.clip(n[k, b], 1.0, W) - 1.0) // 2).astype(np.intp)  # the lower median
-            L = L.copy()
             L[k, b] = srt[np.arange(len(k)), mid]
         use = use & ~early
         if not np.count_nonzero(use):
-            return L, n
+            return
+    took = use.astype(np.float64)  # 1 where a sample, else 0
     lim = outlier * L
-    pull = np.minimum(np.maximum(length - L, -lim), lim)
-    return L + (rate * use) * pull, n + use
+    pull = length - L
+    np.maximum(pull, -lim, out=pull)
+    np.minimum(pull, lim, out=pull)  # clip(ℓ − L, ±outlier·L)
+    pull *= took
+    pull *= rate
+    L += pull
+    n += took
 
 
 def body_axes(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_known: Mask,

@@ -12,6 +12,8 @@ hidden bone's last seen direction, turned with the body and with the swing of th
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 
@@ -33,6 +35,19 @@ MAX_BONE = {"torso": 0.6, "head": 0.4, "arm": 0.5, "hand": 0.15, "leg": 0.6, "fo
 OUTLIER = 0.2  # once learned, a length sample pulls by at most this (relative) × rate
 
 
+@dataclass(frozen=True)
+class _Masks:
+    """Per bone (K,B), from a frame's states: ``both`` ends tracked; ``ends_seen`` both ends
+    tracked or inferred and ``lost`` the child not tracked (N), None when every joint is
+    seen; ``when`` (K,B+P,1) ``both`` of what ``Proportions.dirs`` holds. Read only."""
+
+    key: bytes
+    both: Mask
+    ends_seen: Mask | None
+    lost: Mask | None
+    when: Mask
+
+
 class Proportions:
     """Bone statistics and last seen directions of every body slot of one sensor."""
 
@@ -45,11 +60,14 @@ class Proportions:
         self.seen = np.zeros((slots, B))
         self.first = np.full((slots, B, cfg.bone_samples), np.inf)
         self.rot = np.broadcast_to(np.eye(3), (slots, 3, 3)).copy()
-        self.body_dir = np.zeros((slots, B, 3))
-        # snap[r, p]: lead bone tb.lead_a[p]'s direction when bone tb.lead_b[p] was last seen
-        self.snap = np.zeros((slots, len(self.tb.lead_b), 3))
+        # directions in the body frame, one array (one update per frame) in two parts:
+        # body_dir[r, b] every bone's last seen direction; snap[r, p] lead bone tb.lead_a[p]'s
+        # direction when bone tb.lead_b[p] was last seen
+        self.dirs = np.zeros((slots, B + len(self.tb.lead_b), 3))
+        self.body_dir, self.snap = self.dirs[:, :B], self.dirs[:, B:]
         self.known = np.zeros((slots, B), dtype=bool)
         self._held: tuple[Rows, Array, Array] | None = None  # held()'s last answer
+        self._last_masks: _Masks | None = None
         self.configure(cfg)
 
     def configure(self, cfg: config.Pipeline) -> None:
@@ -98,52 +116,51 @@ class Proportions:
         child = tb.child_sel
         view = isinstance(rows, slice)  # the slots' rows are views: updated in place
         self._held = None
-        bones = correct.bone_vectors(xyz, self.topo)
+        pos = np.ascontiguousarray(xyz)  # (the pipeline's are strided: gathers cost more)
+        bones = correct.bone_vectors(pos, self.topo)
         length = correct.lengths(bones)
-        seen, tracked = st > N, st == T  # (K,J), then at both ends of each bone (K,B):
-        use = seen[:, child] & seen.take(tb.parent, axis=1)
-        both = tracked[:, child] & tracked.take(tb.parent, axis=1)
+        masks = self._masks(st)
+        both = masks.both
         # 1. bone lengths, learned where both ends are seen (tracked or inferred, not bunched)
-        use &= length > MIN_BONE
+        use = length > MIN_BONE
+        if masks.ends_seen is not None:
+            use &= masks.ends_seen
         use &= length < self.max_bone
-        L0, n0 = self.length[rows], self.seen[rows].copy()  # n0: before this frame
-        first = self.first[rows]
-        L, n = correct.learn_lengths(L0, n0, first, length, use, self.alpha, OUTLIER)
-        self.length[rows], self.seen[rows] = L, n
+        L, n, first = self.length[rows], self.seen[rows], self.first[rows]
+        had = None if np.count_nonzero(n) == n.size else n > 0  # a length before this frame
+        correct.learn_lengths_into(L, n, first, length, use, self.alpha, OUTLIER)
         if not view:
-            self.first[rows] = first
+            self.length[rows], self.seen[rows], self.first[rows] = L, n, first
         # 2. the body frame, and each tracked bone's direction in it: u = Rᵀ d (row form)
         hips = tb.hip_bones
-        rot = correct.body_axes(xyz, st, self.body_dir[rows].take(hips, axis=1),
+        rot = correct.body_axes(pos, st, self.body_dir[rows].take(hips, axis=1),
                                 self.known[rows].take(hips, axis=1), self.rot[rows], self.topo)
         self.rot[rows] = rot
         u_now = np.matmul(bones, rot)
         u_now /= np.maximum(length, 1e-9)[..., None]
-        if view:  # body_dir = u_now where tracked, else as before; known: ever tracked
-            body_dir, known = self.body_dir[rows], self.known[rows]
-            np.copyto(body_dir, u_now, where=both[..., None])
+        # where tracked: body_dir = u_now, and the lead bones' directions as each bone below
+        # them is seen, snap[r, p] = u_now[k, a] where both[k, b] for the pairs p = (b, a)
+        now = u_now.take(tb.dir_from, axis=1)
+        if view:
+            np.copyto(self.dirs[rows], now, where=masks.when)
+            known = self.known[rows]
             known |= both
         else:
-            body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
+            self.dirs[rows] = np.where(masks.when, now, self.dirs[rows])
             known = self.known[rows] | both
-            self.body_dir[rows], self.known[rows] = body_dir, known
-        # the lead bones' directions as each bone below them is seen: snap[r, p] = u_now[k, a]
-        # where both[k, b] for the pairs p = (b, a)
-        now = both.take(tb.lead_b, axis=1)[..., None]
-        if view:
-            np.copyto(self.snap[rows], u_now.take(tb.lead_a, axis=1), where=now)
-        else:
-            self.snap[rows] = np.where(now, u_now.take(tb.lead_a, axis=1), self.snap[rows])
+            self.known[rows] = known
         # 3. states: fitted (F) where a tracked bone's measured length is off by more than the
         # paper's tolerance; estimated (E) where a joint is not tracked and can be rebuilt
         out = st.copy()
-        off = both & (np.abs(length - L) > cfg.tolerance * L)
-        if np.count_nonzero(n0) < n0.size:  # only bones that had a length before this frame
-            off &= n0 > 0
+        off = np.abs(length - L) > cfg.tolerance * L
+        off &= both
+        if had is not None:
+            off &= had
         hid = None
-        if np.count_nonzero(seen) < seen.size:  # a joint not tracked (N) may be rebuilt
+        if masks.lost is not None:  # a joint not tracked (N) may be rebuilt
+            body_dir = self.body_dir[rows]
             Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
-            hid = (st[:, child] == N) & known_h & has
+            hid = masks.lost & known_h & has
             if not np.count_nonzero(hid):
                 hid = None
         if hid is not None or np.count_nonzero(off):
@@ -152,8 +169,30 @@ class Proportions:
             if hid is not None:
                 xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
                 sub[hid] = E
-            out[:, child] = sub
+            if not isinstance(child, slice):  # a slice is a view: already written
+                out[:, child] = sub
         return xyz, out
+
+    def _masks(self, st: npt.NDArray[np.int8]) -> _Masks:
+        """What the states ``st`` (K,J) say about each bone (K,B); a frame's states are often
+        the last frame's (the answer is kept for them)."""
+        key = st.tobytes()
+        last = self._last_masks
+        if last is not None and last.key == key:  # (J per body: the same K)
+            return last
+        tb = self.tb
+        child, parent = tb.child_sel, tb.parent
+        tracked = st == T
+        both = tracked[:, child] & tracked.take(parent, axis=1)
+        seen = st > N
+        if np.count_nonzero(seen) == seen.size:  # every joint tracked or inferred
+            use, lost = None, None
+        else:
+            use = seen[:, child] & seen.take(parent, axis=1)
+            lost = st[:, child] == N
+        when = both.take(tb.dir_from_seen, axis=1)[..., None]
+        self._last_masks = _Masks(key, both, use, lost, when)
+        return self._last_masks
 
     def _estimate(self, rows: Rows, xyz: Array, hid: Mask, u_now: Array, body_dir: Array,
                   known: Mask, L: Array, rot: Array) -> Array:
