@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from itertools import chain
 from math import atan2, cos, pi, sin, sqrt
 
 import numpy as np
@@ -293,31 +294,35 @@ def _axes_floats(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_kn
     """``body_axes`` for a few bodies in plain floats: the same maths, a fraction of the calls
     (the frame joints read out once, body by body in floats, the rotations made an array once).
     ``prev`` itself where it stands for every body."""
+    K = len(xyz)
     ends = tables(topo).ends
     rots: list[tuple[float, ...] | None] = []
-    for (po, pu, pl, pr), (so, su, sl, sr), (hl, hr), (kl, kr) in zip(
-            xyz.take(ends, axis=1).tolist(), (state.take(ends, axis=1) == T).tolist(),
-            hip_dir.tolist(), hip_known.tolist(), strict=True):
+    # per body, flat: origin, up, left hip, right hip (12); the hips' learned directions (6)
+    for p, (so, su, sl, sr), h, (kl, kr) in zip(
+            xyz.take(ends, axis=1).reshape(K, 12).tolist(),
+            (state.take(ends, axis=1) == T).tolist(), hip_dir.reshape(K, 6).tolist(),
+            hip_known.tolist(), strict=True):
         if not (so and su and (sl or sr)):  # no spine, or no hip: as before
             rots.append(None)
             continue
-        o0, o1, o2 = po
-        y0, y1, y2 = pu[0] - o0, pu[1] - o1, pu[2] - o2
+        o0, o1, o2 = p[0], p[1], p[2]
+        y0, y1, y2 = p[3] - o0, p[4] - o1, p[5] - o2
         n = sqrt(y0 * y0 + y1 * y1 + y2 * y2)
         s = 1.0 / (1e-9 if n < 1e-9 else n)
         y0, y1, y2 = y0 * s, y1 * s, y2 * s
         x0 = x1 = x2 = 0.0
-        # each tracked hip: its direction learned (α from the hip bone), or along ∓x before
-        for p, seen, h, taught, a0 in ((pl, sl, hl, kl, pi), (pr, sr, hr, kr, 0.0)):
+        # each tracked hip (at p[i:i+3], its direction at h[j:j+3]): its direction learned
+        # (α from the hip bone), or along ∓x before
+        for i, j, seen, taught, a0 in ((6, 0, sl, kl, pi), (9, 3, sr, kr, 0.0)):
             if not seen:
                 continue
-            d0, d1, d2 = p[0] - o0, p[1] - o1, p[2] - o2
+            d0, d1, d2 = p[i] - o0, p[i + 1] - o1, p[i + 2] - o2
             k = d0 * y0 + d1 * y1 + d2 * y2
             d0, d1, d2 = d0 - k * y0, d1 - k * y1, d2 - k * y2  # the part ⟂ y
             n = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             s = 1.0 / (1e-9 if n < 1e-9 else n)
             d0, d1, d2 = d0 * s, d1 * s, d2 * s
-            a = atan2(h[2], h[0]) if taught else a0
+            a = atan2(h[j + 2], h[j]) if taught else a0
             c, sn = cos(a), sin(a)
             # x += d cos α + (y × d) sin α
             x0 += d0 * c + (y1 * d2 - y2 * d1) * sn
@@ -331,13 +336,15 @@ def _axes_floats(xyz: Array, state: npt.NDArray[np.int8], hip_dir: Array, hip_kn
         rots.append((x0, y0, x1 * y2 - x2 * y1,
                      x1, y1, x2 * y0 - x0 * y2,
                      x2, y2, x0 * y1 - x1 * y0))  # row by row; columns x, y, z = x × y
-    if None not in rots:
-        return np.array(rots).reshape(-1, 3, 3)
     got = [k for k, r in enumerate(rots) if r is not None]
     if not got:
         return prev
+    made = np.fromiter(chain.from_iterable(r for r in rots if r is not None), np.float64,
+                       9 * len(got))
+    if len(got) == K:
+        return made.reshape(K, 3, 3)
     out = prev.copy()
-    out[got] = np.array([rots[k] for k in got]).reshape(-1, 3, 3)
+    out[got] = made.reshape(-1, 3, 3)
     return out
 
 
