@@ -30,7 +30,7 @@ from edge.core.topology import Topology
 Array = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
 
-ONE_BY_ONE = 8  # body_axes: up to this many bodies, body_axes_one each beats the batch
+ONE_BY_ONE = 8  # body_axes: up to this many bodies, plain floats body by body beat the batch
 SHORT = 0.25  # hold_lengths: a bone shorter than this part of its length has lost its direction
 
 _LIMB_GROUPS = ("arm", "hand", "leg", "foot")
