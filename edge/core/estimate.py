@@ -12,11 +12,14 @@ hidden bone's last seen direction, turned with the body and with the swing of th
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import numpy.typing as npt
 
 from edge import config
 from edge.core import correct, smooth
+from edge.core.fit import LOOSE
 from edge.core.frame import E, F, N, T
 from edge.core.topology import Topology
 
@@ -32,6 +35,19 @@ MAX_BONE = {"torso": 0.6, "head": 0.4, "arm": 0.5, "hand": 0.15, "leg": 0.6, "fo
 OUTLIER = 0.2  # once learned, a length sample pulls by at most this (relative) × rate
 
 
+@dataclass(frozen=True)
+class _Masks:
+    """Per bone (K,B), from a frame's states: ``both`` ends tracked; ``ends_seen`` both ends
+    tracked or inferred and ``lost`` the child not tracked (N), None when every joint is
+    seen; ``when`` (K,B+P,1) ``both`` of what ``Proportions.dirs`` holds. Read only."""
+
+    key: bytes
+    both: Mask
+    ends_seen: Mask | None
+    lost: Mask | None
+    when: Mask
+
+
 class Proportions:
     """Bone statistics and last seen directions of every body slot of one sensor."""
 
@@ -44,14 +60,20 @@ class Proportions:
         self.seen = np.zeros((slots, B))
         self.first = np.full((slots, B, cfg.bone_samples), np.inf)
         self.rot = np.broadcast_to(np.eye(3), (slots, 3, 3)).copy()
-        self.body_dir = np.zeros((slots, B, 3))
-        self.snap = np.zeros((slots, B, B, 3))  # every bone's direction when each was seen
+        # directions in the body frame, one array (one update per frame) in two parts:
+        # body_dir[r, b] every bone's last seen direction; snap[r, p] lead bone tb.lead_a[p]'s
+        # direction when bone tb.lead_b[p] was last seen
+        self.dirs = np.zeros((slots, B + len(self.tb.lead_b), 3))
+        self.body_dir, self.snap = self.dirs[:, :B], self.dirs[:, B:]
         self.known = np.zeros((slots, B), dtype=bool)
+        self._held: tuple[Rows, Array, Array] | None = None  # held()'s last answer
+        self._last_masks: _Masks | None = None
         self.configure(cfg)
 
     def configure(self, cfg: config.Pipeline) -> None:
         self.cfg = cfg
         self.alpha = 1.0 - 0.5 ** ((1.0 / 30.0) / cfg.bone_halflife)
+        self._held = None
 
     def reset(self, row: int) -> None:
         """Forget slot ``row`` (a new body takes it)."""
@@ -60,68 +82,117 @@ class Proportions:
         self.first[row] = np.inf
         self.rot[row] = np.eye(3)
         self.known[row] = False
+        self._held = None
 
     def held(self, rows: Rows) -> tuple[Array, Array]:
         """What the output holds each bone to: (length (K,B) m, tolerance σ (K,B) m).
 
         A bone never seen takes its twin's length once the twin has ``TRUST`` samples; one with
         neither is not held (σ = ``fit.LOOSE``); the tolerance is ``bone_tolerance`` of the
-        length."""
-        from edge.core.fit import LOOSE
-
+        length. The answer stands until the next ``correct``, ``reset`` or ``configure`` (the
+        output ticks faster than frames come): do not write into it."""
+        last = self._held
+        if last is not None and isinstance(rows, slice) and last[0] == rows:
+            return last[1], last[2]
         L, n = self.length[rows], self.seen[rows]
-        if n.min() > 0:  # every bone has its own length
-            return L, np.where(L > 0, self.cfg.bone_tolerance * L, LOOSE)
-        m = self.tb.mirror
-        twin = (n[:, m] >= TRUST) & (n <= 0)
-        L = np.where(twin, L[:, m], L)
-        has = (n > 0) | twin
-        sigma = self.cfg.bone_tolerance * L
-        return L, np.where(has & (L > 0), sigma, LOOSE)
+        if np.count_nonzero(n) == n.size:  # every bone has its own length (n ≥ 0: a count)
+            sigma = self.cfg.bone_tolerance * L
+            if np.count_nonzero(L > 0) < L.size:
+                sigma = np.where(L > 0, sigma, LOOSE)
+        else:
+            m = self.tb.mirror
+            twin = (n[:, m] >= TRUST) & (n <= 0)
+            L = np.where(twin, L[:, m], L)
+            has = (n > 0) | twin
+            sigma = np.where(has & (L > 0), self.cfg.bone_tolerance * L, LOOSE)
+        if isinstance(rows, slice):
+            self._held = rows, L, sigma
+        return L, sigma
 
     def correct(self, rows: Rows, xyz: Array, st: npt.NDArray[np.int8]
                 ) -> tuple[Array, npt.NDArray[np.int8]]:
         """Learn from the K bodies of one frame; return positions to filter and states."""
-        tb, cfg, topo = self.tb, self.cfg, self.topo
+        tb, cfg = self.tb, self.cfg
         child = tb.child_sel
-        bones = correct.bone_vectors(xyz, topo)
+        view = isinstance(rows, slice)  # the slots' rows are views: updated in place
+        self._held = None
+        pos = np.ascontiguousarray(xyz)  # (the pipeline's are strided: gathers cost more)
+        bones = correct.bone_vectors(pos, self.topo)
         length = correct.lengths(bones)
-        sc, sp = st[:, child], np.take(st, tb.parent, axis=1)  # the states at both ends
-        both = (sc == T) & (sp == T)
+        masks = self._masks(st)
+        both = masks.both
         # 1. bone lengths, learned where both ends are seen (tracked or inferred, not bunched)
-        use = (sc > N) & (sp > N)
-        use &= (length > MIN_BONE) & (length < self.max_bone)
-        L0, n0 = self.length[rows], self.seen[rows].copy()  # n0: before this frame
-        first = self.first[rows]
-        L, n = correct.learn_lengths(L0, n0, first, length, use, self.alpha, OUTLIER)
-        self.length[rows], self.seen[rows], self.first[rows] = L, n, first
+        use = length > MIN_BONE
+        if masks.ends_seen is not None:
+            use &= masks.ends_seen
+        use &= length < self.max_bone
+        L, n, first = self.length[rows], self.seen[rows], self.first[rows]
+        had = None if np.count_nonzero(n) == n.size else n > 0  # a length before this frame
+        correct.learn_lengths_into(L, n, first, length, use, self.alpha, OUTLIER)
+        if not view:
+            self.length[rows], self.seen[rows], self.first[rows] = L, n, first
         # 2. the body frame, and each tracked bone's direction in it: u = Rᵀ d (row form)
-        rot = correct.body_axes(xyz, st, self.body_dir[rows][:, tb.hips],
-                                self.known[rows][:, tb.hips], self.rot[rows], topo)
+        hips = tb.hip_bones
+        rot = correct.body_axes(pos, st, self.body_dir[rows].take(hips, axis=1),
+                                self.known[rows].take(hips, axis=1), self.rot[rows], self.topo)
         self.rot[rows] = rot
         u_now = np.matmul(bones, rot)
         u_now /= np.maximum(length, 1e-9)[..., None]
-        body_dir = np.where(both[..., None], u_now, self.body_dir[rows])
-        # every bone's direction as this one is seen: snap[r, b] = u_now[k] where both[k, b]
-        if isinstance(rows, slice):
-            np.copyto(self.snap[rows], u_now[:, None], where=both[:, :, None, None])
+        # where tracked: body_dir = u_now, and the lead bones' directions as each bone below
+        # them is seen, snap[r, p] = u_now[k, a] where both[k, b] for the pairs p = (b, a)
+        now = u_now.take(tb.dir_from, axis=1)
+        if view:
+            np.copyto(self.dirs[rows], now, where=masks.when)
+            known = self.known[rows]
+            known |= both
         else:
-            k, b = np.nonzero(both)
-            self.snap[rows[k], b] = u_now[k]
-        known = self.known[rows] | both
-        self.body_dir[rows], self.known[rows] = body_dir, known
+            self.dirs[rows] = np.where(masks.when, now, self.dirs[rows])
+            known = self.known[rows] | both
+            self.known[rows] = known
         # 3. states: fitted (F) where a tracked bone's measured length is off by more than the
         # paper's tolerance; estimated (E) where a joint is not tracked and can be rebuilt
         out = st.copy()
-        sub = out[:, child]
-        sub[both & (n0 > 0) & (np.abs(length - L) > cfg.tolerance * L)] = F
-        Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
-        hid = (sc == N) & known_h & has
-        if np.count_nonzero(hid):
-            xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
-            sub[hid] = E
-        out[:, child] = sub
+        off = np.abs(length - L) > cfg.tolerance * L
+        off &= both
+        if had is not None:
+            off &= had
+        hid = None
+        if masks.lost is not None:  # a joint not tracked (N) may be rebuilt
+            body_dir = self.body_dir[rows]
+            Lh, has, dir_h, known_h = correct.with_mirror(L, n, body_dir, known, tb, TRUST)
+            hid = masks.lost & known_h & has
+            if not np.count_nonzero(hid):
+                hid = None
+        if hid is not None or np.count_nonzero(off):
+            sub = out[:, child]
+            sub[off] = F
+            if hid is not None:
+                xyz = self._estimate(rows, xyz, hid, u_now, dir_h, known_h, Lh, rot)
+                sub[hid] = E
+            if not isinstance(child, slice):  # a slice is a view: already written
+                out[:, child] = sub
         return xyz, out
+
+    def _masks(self, st: npt.NDArray[np.int8]) -> _Masks:
+        """What the states ``st`` (K,J) say about each bone (K,B); a frame's states are often
+        the last frame's (the answer is kept for them)."""
+        key = st.tobytes()
+        last = self._last_masks
+        if last is not None and last.key == key:  # (J per body: the same K)
+            return last
+        tb = self.tb
+        child, parent = tb.child_sel, tb.parent
+        tracked = st == T
+        both = tracked[:, child] & tracked.take(parent, axis=1)
+        seen = st > N
+        if np.count_nonzero(seen) == seen.size:  # every joint tracked or inferred
+            use, lost = None, None
+        else:
+            use = seen[:, child] & seen.take(parent, axis=1)
+            lost = st[:, child] == N
+        when = both.take(tb.dir_from_seen, axis=1)[..., None]
+        self._last_masks = _Masks(key, both, use, lost, when)
+        return self._last_masks
 
     def _estimate(self, rows: Rows, xyz: Array, hid: Mask, u_now: Array, body_dir: Array,
                   known: Mask, L: Array, rot: Array) -> Array:
@@ -138,7 +209,8 @@ class Proportions:
         ok = tb.leads[ab] & hid & known[k, ab] & ~hidden[k, tb.parent[ab]]
         u = body_dir
         if np.count_nonzero(ok):
-            then = self.snap[rows][k, tb.bones, ab]  # the anchor bone when this one was seen
+            # the anchor bone when this one was seen
+            then = self.snap[rows][k, tb.lead_pair[tb.bones, ab]]
             u = np.where(ok[..., None], correct.swing(then, u_now[k, ab], u), u)
         est = np.matmul(u, np.swapaxes(rot, -1, -2))  # d = R u
         est *= L[..., None]
