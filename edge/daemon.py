@@ -15,6 +15,7 @@ pipeline. With two or more sensors, ``edge.fusion`` adds the fused stream
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -51,10 +52,8 @@ def malformed(out: frame.Frame, max_bodies: int) -> str | None:
         return f"{len(ids)} bodies > pipeline.max_bodies {max_bodies}"
     if len(set(ids)) != len(ids):
         return f"repeated body ids {ids}"
-    for b in out.bodies:
-        if b.xyz is not None and not np.isfinite(b.xyz).all():
-            return f"body {b.id}: a coordinate is not finite"
-    return None
+    bad = [b.id for b in out.bodies if b.xyz is not None and not np.isfinite(b.xyz).all()]
+    return f"body {bad[0]}: a coordinate is not finite" if bad else None
 
 
 @dataclass
@@ -118,7 +117,6 @@ class Daemon:
         # whether a topic has subscribers, where the broker can tell (set by edge.appliance)
         self.wants: Callable[[str], bool] | None = None
         self.reported: tuple[str, ...] | None = None  # the filters edge/broker lists
-        self._wanted_cache: dict[str, tuple[tuple[str, ...], bool]] = {}
 
     # -- MQTT callbacks (run inside client.loop, on this thread) -------------------------
     def _on_connect(self, client: paho.Client, _u: Any, _f: Any, rc: Any, _p: Any = None
@@ -212,31 +210,22 @@ class Daemon:
             sensor.unsent = now
 
     def _broker_report(self, payload: bytes | bytearray) -> None:
-        """Keep the broker's counters (edge/broker) for edge/status."""
-        try:
+        """Keep the broker's counters (edge/broker) for edge/status, and its clients' filters."""
+        with contextlib.suppress(ValueError):
             report = json.loads(payload)
-        except ValueError:
-            return
-        self.broker = report if isinstance(report, dict) else {}
-        filters = self.broker.get("filters")
-        self.reported = (tuple(filters) if isinstance(filters, list)
-                         and all(isinstance(f, str) for f in filters) else None)
+            self.broker = report if isinstance(report, dict) else {}
+            got = self.broker.get("filters")
+            self.reported = tuple(got) if isinstance(got, list) else None
 
     def wanted(self, topic: str) -> bool:
         """Whether anyone subscribes to ``topic``: in the broker's process (edge run) its own
-        table or Mosquitto's log (``wants``); beside edge's broker in another process (the
-        image's two services), the filters its ``edge/broker`` report lists (at most a second
-        old); True when neither can tell (another broker)."""
+        table or Mosquitto's log (``wants``); beside edge's broker in another process, the
+        filters its ``edge/broker`` lists; True when neither can tell (another broker)."""
         if self.wants is not None:
             return self.wants(topic)
         filters = self.reported
-        if filters is None:
-            return True
-        hit = self._wanted_cache.get(topic)
-        if hit is None or hit[0] is not filters:
-            hit = self._wanted_cache[topic] = (filters,
-                                               any(users.matches(f, topic) for f in filters))
-        return hit[1]
+        return filters is None or any(isinstance(f, str) and users.matches(f, topic)
+                                      for f in filters)
 
     # -- control -------------------------------------------------------------------------
     def _control(self, payload: bytes | bytearray) -> None:
