@@ -1,9 +1,12 @@
 """The correction daemon (``edge correct``): raw frames in over MQTT, 60 Hz corrected frames out.
 
-One thread runs everything: ``client.loop(timeout)`` waits for the broker's data until the next
-output tick (messages are stamped on arrival with the monotonic clock), then every sensor's
-pipeline ticks and its frame is published, QoS 0, not retained. Output timing therefore comes
-from the monotonic clock, never from input; a stale frame is never queued (there is no queue).
+One thread runs everything: ``mqtt.loop`` reads the broker's data until the next output tick
+(raw frames are stamped on arrival with the monotonic clock and kept in ``inbox``), then the
+tick pushes them into their pipelines, in order, each with its arrival time, and every sensor's
+pipeline ticks and its frame is published, QoS 0, not retained. The output is as if each frame
+had been pushed on arrival (nothing reads a pipeline between ticks), but a frame's work runs in
+one burst with the tick's, on warm caches. Output timing comes from the monotonic clock, never
+from input; a stale output frame is never queued.
 
 Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out (nothing else under
 that prefix but fused streams: a viewer overlays raw frames from ``<raw_prefix>/<sensor>``,
@@ -42,18 +45,7 @@ STATUS_TOPIC = "edge/status"
 CONTROL_TOPIC = "edge/control"
 BROKER_TOPIC = "edge/broker"  # the broker's retained counters, carried into edge/status
 OFFLINE = json.dumps({"state": "offline", "online": False})
-
-
-def malformed(out: frame.Frame, max_bodies: int) -> str | None:
-    """Why a corrected frame must not go out (a client's ``frame.parse`` would refuse it), or
-    None: repeated body ids, more than ``max_bodies`` bodies, a coordinate not finite."""
-    ids = [b.id for b in out.bodies]
-    if len(ids) > max_bodies:
-        return f"{len(ids)} bodies > pipeline.max_bodies {max_bodies}"
-    if len(set(ids)) != len(ids):
-        return f"repeated body ids {ids}"
-    bad = [b.id for b in out.bodies if b.xyz is not None and not np.isfinite(b.xyz).all()]
-    return f"body {bad[0]}: a coordinate is not finite" if bad else None
+INBOX = 256  # raw frames held for the next tick, at most (a second of 8 sensors at 30 Hz)
 
 
 @dataclass
@@ -99,6 +91,7 @@ class Daemon:
         self.sensors: dict[str, Sensor] = {}
         self.drops = Drops(cfg.daemon.log_every)
         self.latency: deque[float] = deque(maxlen=2048)  # s, arrival → first output with it
+        self.inbox: list[tuple[str, bytes | bytearray, float]] = []  # raw frames, to the tick
         self.stop_event = threading.Event()
         self.connected = False
         self.subscribed = False
@@ -156,7 +149,10 @@ class Daemon:
         if msg.topic == CONTROL_TOPIC:
             self._control(msg.payload)
             return
-        self._raw(msg.topic[len(self.cfg.daemon.raw_prefix) + 1:], msg.payload, now)
+        name = msg.topic[len(self.cfg.daemon.raw_prefix) + 1:]
+        if len(self.inbox) >= INBOX:  # ticks that cannot keep up: the oldest frame goes
+            self.drops.add("backlog", self.inbox.pop(0)[0], f"{INBOX} frames wait", now)
+        self.inbox.append((name, msg.payload, now))
 
     def _raw(self, name: str, payload: bytes | bytearray, now: float) -> None:
         """One raw frame of sensor ``name``: parsed, gated, pushed into its pipeline."""
@@ -376,7 +372,11 @@ class Daemon:
 
     # -- the loop ------------------------------------------------------------------------
     def tick(self, now: float) -> None:
-        """One output tick: every sensor's corrected frame for ``now``."""
+        """One output tick: the raw frames that came since the last, then every sensor's
+        corrected frame for ``now``."""
+        inbox, self.inbox = self.inbox, []
+        for name, payload, arrival in inbox:
+            self._raw(name, payload, arrival)
         prefix = self.cfg.daemon.corrected_prefix
         for name, s in list(self.sensors.items()):
             out = s.pipe.tick(now)
@@ -384,7 +384,7 @@ class Daemon:
                 if not s.pipe.active and now - s.last_arrival > 60.0:
                     del self.sensors[name]  # a sensor gone for a minute is forgotten
                 continue
-            bad = malformed(out, self.cfg.pipeline.max_bodies)
+            bad = sanity.unsendable(out, self.cfg.pipeline.max_bodies)
             if bad:  # never publish what a client's parser would refuse
                 self.drops.add("bad_output", name, bad, now)
                 continue
@@ -407,7 +407,7 @@ class Daemon:
             return
         if out is None:
             return
-        bad = malformed(out, self.cfg.pipeline.max_bodies)
+        bad = sanity.unsendable(out, self.cfg.pipeline.max_bodies)
         if bad:
             self.drops.add("bad_output", self.fused.name, bad, now)
         elif self.connected:
@@ -481,7 +481,7 @@ class Daemon:
             start, k = self._grid
             due = start + k / rate
             if now < due:
-                rc = self.client.loop(timeout=min(due - now, 0.05))
+                rc = mqtt.loop(self.client, min(due - now, 0.05))
                 if rc != paho.MQTT_ERR_SUCCESS:
                     socket_open = False
                     self.connected = False
@@ -510,9 +510,9 @@ class Daemon:
             info = self.client.publish(STATUS_TOPIC, OFFLINE, qos=1, retain=True)
             deadline = time.monotonic() + 1.0
             while not info.is_published() and time.monotonic() < deadline:
-                self.client.loop(timeout=0.05)
+                mqtt.loop(self.client, 0.05)
             self.client.disconnect()
-            self.client.loop(timeout=0.1)
+            mqtt.loop(self.client, 0.1)
         log.info("stopped")
         return 0
 

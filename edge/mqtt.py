@@ -1,19 +1,21 @@
-"""paho-mqtt clients made the same way everywhere: MQTT 3.1.1, TCP_NODELAY, credentials, ids."""
+"""paho-mqtt clients made the same way everywhere: MQTT 3.1.1, TCP_NODELAY, credentials, ids;
+and ``loop``, paho's network loop for a client one thread both reads and publishes with."""
 
 from __future__ import annotations
 
 import os
 import random
+import select
 import socket
 from typing import Any
 
 import paho.mqtt.client as paho
-from paho.mqtt.enums import CallbackAPIVersion
+from paho.mqtt.enums import CallbackAPIVersion, MQTTErrorCode
 
 from edge import config
 from edge.retry import Backoff
 
-__all__ = ["Backoff", "client"]
+__all__ = ["Backoff", "client", "loop"]
 
 
 def client(cfg: config.Mqtt, role: str, transport: str = "tcp") -> paho.Client:
@@ -35,3 +37,24 @@ def client(cfg: config.Mqtt, role: str, transport: str = "tcp") -> paho.Client:
 
     c.on_socket_open = nodelay
     return c
+
+
+def loop(c: paho.Client, timeout: float) -> MQTTErrorCode:
+    """``c.loop(timeout)`` without the wake-up socket pair paho adds for publishers in other
+    threads: where one thread reads and publishes (the daemon), that pair costs a pass of the
+    loop (a select, a send and a recv) per publish. Built on paho's own external-loop calls."""
+    sock = c.socket()
+    if sock is None:
+        return MQTTErrorCode.MQTT_ERR_NO_CONN
+    pending = getattr(sock, "pending", None)  # TLS: bytes already decrypted, select won't see
+    waiting = bool(pending and pending())
+    try:
+        readable, _, _ = select.select([sock], [sock] if c.want_write() else [], [],
+                                       0.0 if waiting else timeout)
+    except (OSError, ValueError, TypeError):  # closed under us: as paho's loop says it
+        return MQTTErrorCode.MQTT_ERR_CONN_LOST
+    ok = MQTTErrorCode.MQTT_ERR_SUCCESS
+    rc = c.loop_read() if readable or waiting else ok
+    if rc == ok and c.want_write():
+        rc = c.loop_write()
+    return c.loop_misc() if rc == ok else rc

@@ -17,8 +17,8 @@ after ``resync_after`` consecutive frames put it there (then only that body star
 the frame after).
 
 The daemon calls it before ``SensorPipeline.push``, and ``edge.core.clean`` at the same place,
-so an offline run drops what the live one drops. Pure: no I/O, times in seconds, one clock per
-argument.
+so an offline run drops what the live one drops; ``unsendable`` is its check on the way out.
+Pure: no I/O, times in seconds, one clock per argument.
 """
 
 from __future__ import annotations
@@ -275,3 +275,15 @@ def restart_frame(fr: Frame, ids: tuple[str, ...]) -> Frame:
     """A frame just before ``fr`` in which bodies ``ids`` are lost: pushed first, it makes the
     pipeline start their filters again at ``fr`` (``SensorPipeline`` keeps its API)."""
     return Frame(fr.seq, fr.t - 1e-6, tuple(Body(i) for i in ids), dict(fr.extra))
+
+
+def unsendable(out: Frame, max_bodies: int) -> str | None:
+    """Why a corrected frame must not go out (a client's ``frame.parse`` would refuse it), or
+    None: repeated body ids, more than ``max_bodies`` bodies, a coordinate not finite."""
+    ids = [b.id for b in out.bodies]
+    if len(ids) > max_bodies:
+        return f"{len(ids)} bodies > pipeline.max_bodies {max_bodies}"
+    if len(set(ids)) != len(ids):
+        return f"repeated body ids {ids}"
+    bad = [b.id for b in out.bodies if b.xyz is not None and not np.isfinite(b.xyz).all()]
+    return f"body {bad[0]}: a coordinate is not finite" if bad else None
