@@ -26,8 +26,8 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 from test_daemon import start_daemon
 from test_faults import Sensor, Watch, _rss_mb
 
-from edge import config, daemon
-from edge.core import frame, topology
+from edge import config
+from edge.core import frame, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.errors import FrameError
 
@@ -160,7 +160,7 @@ class PipelineMachine(RuleBasedStateMachine):
     def tick(self, dt: float) -> None:
         self.now += dt
         out = self.pipe.tick(self.now)
-        if out is None or daemon.malformed(out, self.cfg.max_bodies):
+        if out is None or sanity.unsendable(out, self.cfg.max_bodies):
             return  # the daemon drops (and counts) what its guard refuses
         data = frame.serialize(out)
         g = frame.parse(data, max_bodies=self.cfg.max_bodies)  # FrameError here: a bad frame
@@ -224,7 +224,7 @@ def test_pipeline_never_repeats_a_body_id() -> None:
         ("push", {"dt": 0.125, "ids": ["1", "2", "5", "6", "7", "3"], "scale": 0.001,
                   "seed": 0, "tracked": 0.0}),
         ("tick", {})])
-    assert all(daemon.malformed(f, 6) is None for f in sent)
+    assert all(sanity.unsendable(f, 6) is None for f in sent)
 
 
 def test_pipeline_never_sends_more_than_max_bodies() -> None:
@@ -233,7 +233,7 @@ def test_pipeline_never_sends_more_than_max_bodies() -> None:
         ("push", {"dt": 0.125, "ids": ["4", "1", "2", "6"], "scale": 0.001, "seed": 0,
                   "tracked": 0.0}),
         ("tick", {})])
-    assert all(daemon.malformed(f, 6) is None for f in sent)
+    assert all(sanity.unsendable(f, 6) is None for f in sent)
 
 
 def test_pipeline_takes_any_gate_in_range() -> None:
@@ -247,14 +247,14 @@ def test_pipeline_takes_any_gate_in_range() -> None:
 
 def test_daemon_guard_refuses_what_a_client_would() -> None:
     ok = frame.Frame(1, 0.0, _bodies(["1", "2"]))
-    assert daemon.malformed(ok, 6) is None
-    assert "repeated" in str(daemon.malformed(frame.Frame(1, 0.0, (*_bodies(["1"]),
+    assert sanity.unsendable(ok, 6) is None
+    assert "repeated" in str(sanity.unsendable(frame.Frame(1, 0.0, (*_bodies(["1"]),
                                                                     frame.Body("1"))), 6))
-    assert "bodies" in str(daemon.malformed(frame.Frame(1, 0.0, _bodies(list("1234567"))), 6))
+    assert "bodies" in str(sanity.unsendable(frame.Frame(1, 0.0, _bodies(list("1234567"))), 6))
     nan = _bodies(["1"])[0]
     assert nan.xyz is not None
     nan.xyz[3, 1] = np.nan
-    assert "finite" in str(daemon.malformed(frame.Frame(1, 0.0, (nan,)), 6))
+    assert "finite" in str(sanity.unsendable(frame.Frame(1, 0.0, (nan,)), 6))
 
 
 # ---- coverage-guided (atheris) -------------------------------------------------------------
