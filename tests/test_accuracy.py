@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from edge import config
+from edge.core import frame
 from edge.eval import methods, withheld
 
 DATA = Path(__file__).parent / "data"
@@ -52,3 +53,22 @@ def test_interpolated_output_scores_zero_against_itself() -> None:
                           np.stack([f.bodies[0].xyz for f in cap.frames]))  # type: ignore[misc]
     s = withheld.score({"0": out}, refs)
     assert s["err_mm"] < 1e-9 and abs(s["shift_ms"]) < 1e-6 and s["bias_max_mm"] < 1e-9
+
+
+def test_the_linear_oracle_averages_white_noise_and_never_loses_to_hold() -> None:
+    """``oracle``: on a body standing still with white noise the best fixed linear predictor
+    averages its past frames (√(1 + 1/9) σ against hold's √2 σ); on a real recording it is
+    never worse than sample-and-hold, which is one of the predictors it chooses from."""
+    rng = np.random.default_rng(5)
+    rest = withheld.load(DATA / "Ges01_wavehand.csv").frames[0].bodies[0]
+    assert rest.xyz is not None and rest.state is not None
+    frames = [frame.Frame(k + 1, k / 30.0, (frame.Body("1", rest.xyz + rng.normal(
+        0.0, 0.01, rest.xyz.shape), np.full(len(rest.state), frame.T, np.int8)),))
+        for k in range(300)]
+    r = withheld.judge(withheld.Capture("still", frames), 20.0,
+                       {"hold": methods.runners(config.Config())["hold"]})
+    assert r["oracle"]["err_mm"] < 0.8 * r["hold"]["err_mm"], r
+    real = withheld.judge(withheld.load(DATA / "Ges01_wavehand.csv"), 15.0,
+                          {"hold": methods.runners(config.Config())["hold"]})
+    assert real["oracle"]["err_mm"] < real["hold"]["err_mm"]
+    assert real["interp"]["err_mm"] < real["oracle"]["err_mm"]  # it sees the future

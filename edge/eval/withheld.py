@@ -22,7 +22,11 @@ Per recording and method (``score``):
 
 The withheld frame carries its own sensor noise, the same for every method, so no method reaches
 zero; ``interp`` (linear interpolation of the sent frames at τ, which sees the future) marks how
-much room a causal method has. Notes: /work/shared/notes/accuracy.md.
+much room a method has, and ``oracle`` how much a causal linear one has: the best fixed linear
+predictor of the withheld frame from the ``LAGS`` + 1 newest sent frames that had arrived by τ,
+its weights fitted by least squares on that recording's own withheld frames (``oracle``). It has
+seen the answers, so it is a bound, not a method: on a recording where it barely beats hold, no
+causal linear filter with fixed weights does better. Notes: /work/shared/notes/accuracy.md.
 """
 
 from __future__ import annotations
@@ -49,7 +53,11 @@ DELAY = (0.010, 0.025)  # s: arrival after capture, uniform
 SHIFT = 0.15  # s: the best-shift diagnostic looks this far either way
 SHIFT_STEP = 0.005  # s
 RATES = (20.0, 15.0)
-REFERENCES = ("interp",)
+REFERENCES = ("interp", "oracle")
+LAGS = 8  # the oracle's predictor: the newest arrived sent frame and this many before it
+
+ORACLE_STEPS = 30  # the oracle's reweighting passes, at most
+ORACLE_FLOOR = 1e-4  # m: in its fit an error below this weighs as much as this
 
 
 @dataclass(frozen=True)
@@ -267,7 +275,60 @@ def judge(cap: Capture, rate: float, run: dict[str, Runner], seed: int = 0,
         res[name] = score(out, refs, 1e3 * float(np.mean(jit)) if jit else math.nan)
     if references:
         res["interp"] = score(interp_outputs(th, bodies), refs)
+        res["oracle"] = oracle(th, refs)
     return res
+
+
+def oracle(th: Thinned, refs: _Refs, lags: int = LAGS) -> dict[str, float]:
+    """The bound of the module doc: each withheld frame of a body, at its tracked joints,
+    predicted as x = s₀ + Σ_q w_q (s_q − s₀) from that body's newest sent frames s₀, s₁, …
+    (capture order) that had arrived by τ, one weight per lag for every joint and axis, fitted
+    on this recording's withheld frames; ``err_mm`` and the per-group errors as ``score``'s (the
+    diagnostics it has none of are NaN)."""
+    arrival = np.array([r.t for r in th.sent])
+    group = np.array(topology.get().group)
+    feats, target, which = [], [], []
+    for b, times in refs.t.items():
+        own = [(a, x.xyz) for a, f in zip(arrival, th.sent_frames, strict=True)
+               for x in f.bodies if x.id == b and x.xyz is not None]
+        if not own:
+            continue
+        arr = np.array([a for a, _ in own])
+        xyz = np.stack([x for _, x in own])  # (n,J,3), capture order = arrival order here
+        for k, tau in enumerate(times.tolist()):
+            j = int(np.searchsorted(arr, tau, side="right")) - 1
+            if j < 0:
+                continue  # nothing has arrived yet: no method shows this body
+            m = refs.tracked[b][k]
+            s0 = xyz[j][m]  # (n,3)
+            # s_q − s₀, q = 1…lags (lags,n,3); before the first frame, the first stands in
+            past = xyz[np.maximum(j - np.arange(1, lags + 1), 0)][:, m] - s0
+            feats.append(past.reshape(lags, -1).T)
+            target.append((refs.xyz[b][k][m] - s0).reshape(-1))
+            which.append(np.repeat(group[m], 3))
+    nan = dict.fromkeys(("shift_mm", "shift_ms", "bias_mm", "bias_max_mm", "jitter_mm"),
+                        math.nan)
+    if not feats or sum(len(t) for t in target) < 10 * lags:
+        return {"err_mm": math.nan, **dict.fromkeys(
+            (f"{g}_mm" for g in topology.GROUPS), math.nan), **nan}
+    A, y, g = np.concatenate(feats), np.concatenate(target), np.concatenate(which)
+    # the judge's error is the mean |error| per joint, not its square: iteratively reweighted
+    # least squares (weights 1/|e| per joint) fits that, from w = 0 (sample-and-hold), and
+    # stops when a pass does not lower it
+    err = np.linalg.norm(y.reshape(-1, 3), axis=-1)
+    for _ in range(ORACLE_STEPS):
+        sw = np.sqrt(np.repeat(1.0 / np.maximum(err, ORACLE_FLOOR), 3))
+        w_new, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
+        e_new = np.linalg.norm((y - A @ w_new).reshape(-1, 3), axis=-1)
+        if e_new.mean() >= err.mean():
+            break
+        err = e_new
+    gj = g[::3]
+    res = {"err_mm": 1e3 * float(err.mean())}
+    for name in topology.GROUPS:
+        res[f"{name}_mm"] = 1e3 * float(err[gj == name].mean()) if (gj == name).any() \
+            else math.nan
+    return {**res, **nan}
 
 
 @dataclass
