@@ -126,7 +126,8 @@ class Pipeline:
                      -1.0, 1.0)
     blend: float = _f(0.0, "edge: a correction is blended into the shown pose over this time "
                       "constant instead of jumping, s; 0 off", 0.0, 1.0)
-    max_speed: float = _f(8.0, "edge: no joint is shown moving faster than this; a larger step is "
+    max_speed: float = _f(15.0, "edge: no joint is shown moving faster than this (a fist in a "
+                          "punch or a foot in a kick reaches 10-14 m/s); a larger step is "
                           "spread over frames, m/s; 0 off", 0.0, 1000.0)
     smooth_noise: float = _f(0.1, "edge clean --smooth: noise of a corrected frame the offline "
                              "smoother assumes, m (1 σ)", 1e-5, 1.0)
@@ -188,9 +189,9 @@ class Config:
 
 # ``edge tune --preset``: pipeline settings measured by ``edge eval`` on real recordings sent at
 # 20 Hz and scored on the withheld frames (docs/quality.md), error ÷ sample-and-hold's:
-# default 0.87, jitter 1.02× Holt's; responsive (no speed limit): 0.87, worst recording 1.09
-# instead of 1.19, jitter 1.13× Holt's, and jumps where the sensor jumps; smooth (corrections
-# blended over 50 ms): jitter 0.53× Holt's, error 1.23.
+# default 0.85 (worst recording 1.01), jitter 1.09× Holt's; responsive (no speed limit): the
+# same error, jitter 1.10× Holt's, and jumps where the sensor jumps; smooth (corrections
+# blended over 50 ms): jitter 0.58× Holt's, error 1.20 (worst 1.39).
 PRESETS: dict[str, dict[str, str]] = {
     "responsive": {"pipeline.max_speed": "0"},
     "default": {},
