@@ -36,6 +36,7 @@ from edge.core.recording import Record
 from edge.errors import ConfigError
 from edge.eval import report
 from edge.eval import views as multi
+from edge.sensors.standin import StandIn
 
 DATA = Path(edge.__file__).parent / "data"
 CFG = config.from_dict({"fusion": {"reference": "a"}})
@@ -258,6 +259,32 @@ def test_two_people_who_cross_keep_their_ids() -> None:
         for tid, tr in fu.tracks.items():
             which.setdefault(str(tid), set()).update(f"{s}:{b}" for s, b in tr.links.items())
     assert which == {"1": {"a:1", "b:7"}, "2": {"a:2", "b:9"}}, which
+
+
+def test_six_people_in_view_of_both_sensors_calibrate() -> None:
+    """Six people (36 pairings of body ids, more than the candidates kept): the pairings whose
+    bones are alike are tried first and kept while they gather frames, so the second sensor is
+    calibrated as fast as with one person (it never was with four or more)."""
+    people = StandIn(6)
+    rng = np.random.default_rng(6)
+    fu = fuse.Fusion(CFG)
+    usable = None
+    for k in range(8 * 30):
+        fa = people.frame_at(k / 30)
+        seen = tuple(Body(str(20 - int(b.id)), (b.xyz - B_POSE.translation) @ B_POSE.rotation
+                          + rng.normal(0, 0.004, (25, 3)), b.state) for b in fa.bodies
+                     if b.xyz is not None)
+        fu.push("a", fa, k / 30 + 0.015)
+        fu.push("b", Frame(fa.seq, fa.t + 50.0, seen[::-1]), k / 30 + 0.02)
+        calib = fu.streams["b"].calib
+        if usable is None and calib is not None and calib.usable:
+            usable = k / 30
+    assert usable is not None and usable < 4.0, usable
+    calib = fu.streams["b"].calib
+    assert calib is not None and calib.pose is not None
+    assert angle_deg(calib.pose.rotation.T @ B_POSE.rotation) < 1.0
+    assert np.linalg.norm(calib.pose.translation - B_POSE.translation) < 0.02
+    assert len(fu.tracks) == 6  # one fused id per person
 
 
 def test_a_sensor_that_drops_out_and_comes_back() -> None:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import numpy.typing as npt
@@ -55,6 +56,14 @@ GROUP_WEIGHT = {"torso": 1.0, "head": 1.0, "arm": 0.6, "hand": 0.2, "leg": 0.6, 
 MAX_LAG = 0.25  # s: the largest time lag between two sensors' frames that is estimated
 
 
+def median(v: Array) -> float:
+    """``np.median`` of a short 1-D array, without its general machinery (the same value)."""
+    s = np.sort(v)
+    m = len(s) // 2
+    return float(s[m]) if len(s) % 2 else float((s[m - 1] + s[m]) / 2.0)
+
+
+@cache
 def mirror_index(topo: Topology) -> npt.NDArray[np.intp]:
     """(J,) joint index with Left and Right swapped (joints without a side map to themselves)."""
     index = topo.index
@@ -127,6 +136,7 @@ class Calibration:
         self.solves = 0
         self.added = 0
         self.last_added = -math.inf
+        self.first_added = -math.inf
         self.running = math.nan  # running frame residual against the pose
         self.running_t = -math.inf
         self.high_since: float | None = None
@@ -159,6 +169,8 @@ class Calibration:
         self.time[k] = now
         self.head = (k + 1) % self.cap
         self.n = min(self.n + 1, self.cap)
+        if not self.added:
+            self.first_added = now
         self.added += 1
         self.last_added = now
         due = REFINE_EVERY if self.state == "ok" else SOLVE_EVERY
@@ -173,8 +185,8 @@ class Calibration:
         pred = self.pose.apply(obs)
         d = np.linalg.norm(pred - ref, axis=-1)
         ds = np.linalg.norm(pred[self.mirror] - ref, axis=-1)
-        a = float(np.median(d[both])) if both.any() else math.inf
-        b = float(np.median(ds[swapped])) if swapped.any() else math.inf
+        a = median(d[both]) if both.any() else math.inf
+        b = median(ds[swapped]) if swapped.any() else math.inf
         return min(a, b)
 
     def _watch(self, ref: Array, obs: Array, both: Mask, swapped: Mask, now: float) -> None:

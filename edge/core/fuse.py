@@ -30,8 +30,9 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import observe, topology
-from edge.core.calibrate import Calibration, mirror_index
+from edge.core import correct, observe, smooth, topology
+from edge.core.calibrate import Calibration, median, mirror_index
+from edge.core.fit import _solve
 from edge.core.frame import Body, Frame, I, N, T
 from edge.core.observe import ALONG, Seen, Stream, Track
 from edge.core.pipeline import SensorPipeline
@@ -44,6 +45,8 @@ VEL_SIGMA = 0.3  # m/s: uncertainty of the velocity a stale measurement is extra
 STALE = 0.15  # s: a sensor's measurement older than this is not fused
 MAX_AHEAD = 0.1  # s: longest extrapolation of a measurement
 STATE_WEIGHT = {T: 1.0, I: 0.1, N: 1e-4}
+_WEIGHT = np.array([STATE_WEIGHT.get(c, 1e-4) for c in range(5)])  # by state code (N I T F E)
+_RANK = np.array([2 if c == T else 1 if c == I else 0 for c in range(5)], dtype=np.int8)
 FACING_GAIN = 0.2  # per frame: how fast the facing agreement follows
 FACING_SWITCH = 0.25  # the agreement beyond which a body's labelling is taken as mirrored
 SWAP_MARGIN = 0.02  # m: a labelling must fit this much better to replace the other
@@ -53,6 +56,12 @@ PAIR_GAP = 0.12  # s: reference frames further apart than this are not interpola
 HISTORY = 1.0  # s of reference frames kept for pairing
 MAX_CANDIDATES = 12  # candidate pairings of body ids kept per sensor before its pose is known
 CANDIDATE_FRAMES = 300  # co-observations each candidate keeps
+CANDIDATE_CHANCE = 20.0  # s: a candidate that has not fitted by then makes room for another
+
+
+def _norm(v: Array) -> float:
+    """|v| of one 3-vector (what np.linalg.norm gives, at a fraction of its cost)."""
+    return math.sqrt(float(v @ v))
 
 
 class Fusion:
@@ -235,24 +244,54 @@ class Fusion:
 
     def _candidates(self, s: Stream, refs: dict[str, tuple[Array, npt.NDArray[np.bool_]]],
                     bodies: dict[str, tuple[Array, States, Array | None]], now: float) -> None:
-        """Several people and no pose yet: every pairing of a reference body with one of this
+        """Several people and no pose yet: a pairing of a reference body with one of this
         sensor's is a candidate; a wrong pairing (two people moving differently) never fits,
-        the first that does becomes the sensor's calibration."""
-        for rid, (xr, mr) in refs.items():
-            for bid, (xo, so, vo) in bodies.items():
-                key = (rid, bid)
-                cand = s.candidates.get(key)
-                if cand is None:
-                    if len(s.candidates) >= MAX_CANDIDATES:
-                        stale = min(s.candidates, key=lambda k: s.candidates[k].last_added)
-                        del s.candidates[stale]
-                    cand = s.candidates[key] = Calibration(
-                        self.topo, seed=sum(map(ord, s.name)), capacity=CANDIDATE_FRAMES)
-                cand.add(xr, mr, xo, so == T, now, vo)
-                if cand.usable and s.calib is not None:
-                    s.calib.absorb(cand)
-                    s.candidates.clear()
-                    return
+        the first that does becomes the sensor's calibration. At most ``MAX_CANDIDATES`` are
+        kept: the pairings whose bones are most alike in length (a person's own, whatever the
+        viewpoint) take the free places first, and a candidate gives its place up only once it
+        is no longer fed or has had ``CANDIDATE_CHANCE`` s to fit, so the kept ones gather the
+        frames they need (with four people or more there are more pairings than places)."""
+        pairs = [(rid, bid) for rid in refs for bid in bodies]
+        if len(pairs) > MAX_CANDIDATES:
+            pairs = self._likely(refs, bodies, pairs)
+        for key in pairs:
+            cand = s.candidates.get(key)
+            if cand is None:
+                if len(s.candidates) >= MAX_CANDIDATES:
+                    done = [k for k, c in s.candidates.items()
+                            if now - c.last_added > 1.0 or now - c.first_added > CANDIDATE_CHANCE]
+                    if not done:
+                        continue
+                    del s.candidates[min(done, key=lambda k: s.candidates[k].last_added)]
+                cand = s.candidates[key] = Calibration(
+                    self.topo, seed=sum(map(ord, s.name)), capacity=CANDIDATE_FRAMES)
+            xr, mr = refs[key[0]]
+            xo, so, vo = bodies[key[1]]
+            cand.add(xr, mr, xo, so == T, now, vo)
+            if cand.usable and s.calib is not None:
+                s.calib.absorb(cand)
+                s.candidates.clear()
+                return
+
+    def _likely(self, refs: dict[str, tuple[Array, npt.NDArray[np.bool_]]],
+                bodies: dict[str, tuple[Array, States, Array | None]],
+                pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+        """``pairs`` ordered by how alike the two bodies' bone lengths are (the median
+        difference over the bones both track; pairings without one come last)."""
+        tb = correct.tables(self.topo)
+
+        def lengths(x: Array, ok: npt.NDArray[np.bool_]) -> tuple[Array, npt.NDArray[np.bool_]]:
+            bones = x[tb.child_sel] - x[tb.parent]
+            return np.sqrt((bones * bones).sum(-1)), ok[tb.child_sel] & ok[tb.parent]
+
+        ref_l = {rid: lengths(x, m) for rid, (x, m) in refs.items()}
+        obs_l = {bid: lengths(x, st == T) for bid, (x, st, _v) in bodies.items()}
+
+        def mismatch(key: tuple[str, str]) -> float:
+            (lr, okr), (lo, oko) = ref_l[key[0]], obs_l[key[1]]
+            both = okr & oko
+            return median(np.abs(lr - lo)[both]) if both.sum() >= 4 else math.inf
+        return sorted(pairs, key=mismatch)
 
     # -- association ---------------------------------------------------------------------
     @staticmethod
@@ -284,14 +323,14 @@ class Fusion:
             had = linked.get(bid)
             if had is not None:
                 others = self._others_centre(self.tracks[had], s.name)
-                if others is None or float(np.linalg.norm(c - others)) < SPLIT:
+                if others is None or _norm(c - others) < SPLIT:
                     continue
                 del self.tracks[had].links[s.name]
             best, best_d = None, ASSOC
             for tid2, tr in self.tracks.items():
                 if s.name in tr.links or tr.centre is None:
                     continue
-                d = float(np.linalg.norm(c - tr.centre))
+                d = _norm(c - tr.centre)
                 if d < best_d:
                     best, best_d = tid2, d
             if best is None:
@@ -326,10 +365,11 @@ class Fusion:
         assert seen.xyz is not None
         ok = seen.state == T
         okm = seen.state[self.mirror] == T
-        if ok.sum() < 4 or okm.sum() < 4:
+        if np.count_nonzero(ok) < 4 or np.count_nonzero(okm) < 4:
             return was
-        d = float(np.median(np.linalg.norm(seen.xyz - last, axis=-1)[ok]))
-        dm = float(np.median(np.linalg.norm(seen.xyz[self.mirror] - last, axis=-1)[okm]))
+        off, offm = seen.xyz - last, seen.xyz[self.mirror] - last
+        d = median(np.sqrt(smooth.dot(off, off))[ok])
+        dm = median(np.sqrt(smooth.dot(offm, offm))[okm])
         if was:
             return not d < dm - SWAP_MARGIN
         return dm < d - SWAP_MARGIN
@@ -393,14 +433,13 @@ class Fusion:
             stale = (VEL_SIGMA * dt) ** 2
             base = var + stale
             k = var * a / (base + var * a)
-            w = np.array([STATE_WEIGHT.get(int(c), 1e-4) for c in st]) * side
-            m = (eye[None] - k[:, None, None] * np.einsum("ji,jk->jik", ray, ray)) * (
+            w = _WEIGHT[st] * side
+            m = (eye[None] - k[:, None, None] * (ray[:, :, None] * ray[:, None, :])) * (
                 w / base)[:, None, None]
             info += m
             vec += np.einsum("jik,jk->ji", m, x)
-            best = np.maximum(best, np.where(st == T, 2, np.where(st == I, 1, 0)).astype(np.int8))
-        xyz: Array = np.linalg.solve(info + 1e-12 * eye[None], vec[..., None])[..., 0].astype(
-            np.float64)
+            np.maximum(best, _RANK[st], out=best)
+        xyz: Array = _solve(info + 1e-12 * eye[None], vec)
         state = np.where(best == 2, T, np.where(best == 1, I, N)).astype(np.int8)
         return xyz, state
 

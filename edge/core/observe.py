@@ -13,6 +13,7 @@ import numpy.typing as npt
 
 from edge.core.calibrate import Calibration
 from edge.core.frame import T
+from edge.core.rigsolve import cross
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
@@ -91,6 +92,8 @@ class Geometry:
         if they faced it; the feet (ankle → foot, whatever their labels) still point the way the
         person faces. ``agree`` < 0: mirrored, ``feet`` its weight (the feet seen)."""
         x, st = seen.raw, seen.state
+        if st[self.shoulders[0]] != T or st[self.shoulders[1]] != T:
+            return
         feet = np.zeros(3)
         seen_feet = 0
         for ankle, foot in self.feet:
@@ -99,14 +102,13 @@ class Geometry:
                 seen_feet += 1
         up = x[self.up_j] - x[self.origin_j]
         across = x[self.shoulders[1]] - x[self.shoulders[0]]
-        nu = float(np.linalg.norm(up))
-        if nu < 1e-6 or not feet.any() or st[self.shoulders[0]] != T or (
-                st[self.shoulders[1]] != T):
+        nu = math.sqrt(float(up @ up))
+        if nu < 1e-6 or not feet.any():
             return
         up /= nu
-        forward = np.cross(up, across)  # the way the labels say the chest faces
+        forward = cross(up, across)  # the way the labels say the chest faces
         feet -= (feet @ up) * up
-        nf, nw = float(np.linalg.norm(feet)), float(np.linalg.norm(forward))
+        nf, nw = math.sqrt(float(feet @ feet)), math.sqrt(float(forward @ forward))
         if nf < 0.03 or nw < 1e-6:
             return
         seen.agree = float(forward @ feet) / (nf * nw)
@@ -117,9 +119,9 @@ class Geometry:
         far side of the body count ``FAR_WEIGHT``."""
         o, up = raw[self.origin_j], raw[self.up_j]
         across = raw[self.shoulders[1]] - raw[self.shoulders[0]]
-        normal = np.cross(across, up - o)
+        normal = cross(across, up - o)
         ray = (o + up) / 2.0
-        nn, nr = float(np.linalg.norm(normal)), float(np.linalg.norm(ray))
+        nn, nr = math.sqrt(float(normal @ normal)), math.sqrt(float(ray @ ray))
         if nn < 1e-9 or nr < 1e-9:
             return np.ones(len(raw))
         c2 = (float(normal @ ray) / (nn * nr)) ** 2
@@ -130,7 +132,7 @@ class Geometry:
     def centre(self, xyz: Array, state: States) -> Array:
         ok = state[self.torso] == T
         pts = xyz[self.torso][ok] if ok.any() else xyz[self.torso]
-        c: Array = pts.mean(axis=0)
+        c: Array = pts.sum(axis=0) / len(pts)  # the mean, without np.mean's machinery
         return c
 
 
@@ -159,3 +161,4 @@ def velocity(seen: Seen | None) -> Array | None:
     v: Array = (seen.raw - x0) / (seen.t - t0)
     v[(s0 != T) | (seen.state != T) | (np.linalg.norm(v, axis=-1) > 5.0)] = 0.0
     return v
+
