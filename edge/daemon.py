@@ -1,12 +1,10 @@
 """The correction daemon (``edge correct``): raw frames in over MQTT, 60 Hz corrected frames out.
 
-One thread runs everything: ``mqtt.loop`` reads the broker's data until the next output tick
-(raw frames are stamped on arrival with the monotonic clock and kept in ``inbox``), then the
-tick pushes them into their pipelines, in order, each with its arrival time, and every sensor's
-pipeline ticks and its frame is published, QoS 0, not retained. The output is as if each frame
-had been pushed on arrival (nothing reads a pipeline between ticks), but a frame's work runs in
-one burst with the tick's, on warm caches. Output timing comes from the monotonic clock, never
-from input; a stale output frame is never queued.
+One thread runs everything: ``mqtt.loop`` waits for the broker's data until the next output
+tick (messages are stamped on arrival with the monotonic clock and pushed into their sensor's
+pipeline at once, so their work is done between ticks), then every sensor's pipeline ticks and
+its frame is published, QoS 0, not retained. Output timing therefore comes from the monotonic
+clock, never from input; a stale frame is never queued (there is no queue).
 
 Topics: ``<raw_prefix>/<sensor>`` in; ``<corrected_prefix>/<sensor>`` out (nothing else under
 that prefix but fused streams: a viewer overlays raw frames from ``<raw_prefix>/<sensor>``,
@@ -45,7 +43,6 @@ STATUS_TOPIC = "edge/status"
 CONTROL_TOPIC = "edge/control"
 BROKER_TOPIC = "edge/broker"  # the broker's retained counters, carried into edge/status
 OFFLINE = json.dumps({"state": "offline", "online": False})
-INBOX = 256  # raw frames held for the next tick, at most (a second of 8 sensors at 30 Hz)
 
 
 @dataclass
@@ -91,7 +88,6 @@ class Daemon:
         self.sensors: dict[str, Sensor] = {}
         self.drops = Drops(cfg.daemon.log_every)
         self.latency: deque[float] = deque(maxlen=2048)  # s, arrival → first output with it
-        self.inbox: list[tuple[str, bytes | bytearray, float]] = []  # raw frames, to the tick
         self.stop_event = threading.Event()
         self.connected = False
         self.subscribed = False
@@ -149,10 +145,7 @@ class Daemon:
         if msg.topic == CONTROL_TOPIC:
             self._control(msg.payload)
             return
-        name = msg.topic[len(self.cfg.daemon.raw_prefix) + 1:]
-        if len(self.inbox) >= INBOX:  # ticks that cannot keep up: the oldest frame goes
-            self.drops.add("backlog", self.inbox.pop(0)[0], f"{INBOX} frames wait", now)
-        self.inbox.append((name, msg.payload, now))
+        self._raw(msg.topic[len(self.cfg.daemon.raw_prefix) + 1:], msg.payload, now)
 
     def _raw(self, name: str, payload: bytes | bytearray, now: float) -> None:
         """One raw frame of sensor ``name``: parsed, gated, pushed into its pipeline."""
@@ -372,11 +365,7 @@ class Daemon:
 
     # -- the loop ------------------------------------------------------------------------
     def tick(self, now: float) -> None:
-        """One output tick: the raw frames that came since the last, then every sensor's
-        corrected frame for ``now``."""
-        inbox, self.inbox = self.inbox, []
-        for name, payload, arrival in inbox:
-            self._raw(name, payload, arrival)
+        """One output tick: every sensor's corrected frame for ``now``."""
         prefix = self.cfg.daemon.corrected_prefix
         for name, s in list(self.sensors.items()):
             out = s.pipe.tick(now)

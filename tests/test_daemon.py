@@ -19,12 +19,10 @@ from typing import Any
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import PASSWORD, TESTER, BrokerProcess, PahoClient
+from conftest import PASSWORD, BrokerProcess, PahoClient
 
-from edge import config, mqtt
 from edge.cli import cli
 from edge.core import frame
-from edge.daemon import INBOX, Daemon
 from edge.sensors import standin as sensor
 
 RAW = "skeleton/raw/k1"
@@ -336,35 +334,3 @@ def test_tuning_the_smoothing_changes_jitter_and_survives_a_restart(
     finally:
         d.stop()
 
-
-def test_frames_wait_for_the_tick_in_order_and_a_stalled_tick_keeps_the_newest(
-        broker: BrokerProcess, mqtt_client: Callable[..., PahoClient]) -> None:
-    """Raw frames are pushed at the next tick, in order, each with its arrival time; when the
-    ticks stall (the fault injected: this test does not tick), at most ``INBOX`` wait, the
-    oldest are dropped as ``backlog`` and counted, and the newest still get in."""
-    cfg = config.with_overrides(config.Config(), {
-        "mqtt.host": broker.host, "mqtt.port": broker.port, "mqtt.username": TESTER,
-        "mqtt.password": PASSWORD})
-    d = Daemon(cfg)
-    d.client.connect(broker.host, broker.port)
-    deadline = time.monotonic() + 10
-    while not d.subscribed and time.monotonic() < deadline:
-        mqtt.loop(d.client, 0.05)
-    assert d.subscribed
-    pub = mqtt_client(broker, user="k1")
-    stand_in = sensor.StandIn(1)
-    n = INBOX + 44
-    for i in range(n):
-        pub.publish(RAW, frame.serialize(stand_in.frame_at(i * 0.001)))
-    deadline = time.monotonic() + 10
-    while len(d.inbox) + d.drops.counts["backlog"] < n and time.monotonic() < deadline:
-        mqtt.loop(d.client, 0.05)
-    assert len(d.inbox) == INBOX and d.drops.counts["backlog"] == n - INBOX
-    assert "k1" not in d.sensors  # nothing is pushed before the tick
-    arrivals = [a for _, _, a in d.inbox]
-    assert arrivals == sorted(arrivals)
-    d.tick(time.monotonic())
-    s = d.sensors["k1"]
-    assert not d.inbox and s.frames_in == INBOX and s.pipe.last_src == n  # the newest frames
-    assert s.last_arrival == arrivals[-1]  # pushed with its arrival time, not the tick's
-    d.client.disconnect()
