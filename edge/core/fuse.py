@@ -225,12 +225,12 @@ class Fusion:
             pairs = [(next(iter(refs)), next(iter(bodies)))]
         elif calib.usable and calib.pose is not None and refs and bodies:
             used: set[str] = set()
+            centres = {rid: self.geo.centre(xr, (mr * T).astype(np.int8))
+                       for rid, (xr, mr) in refs.items()}
             for bid, (x, st, _v) in bodies.items():
                 c = self.geo.centre(calib.pose.apply(x), st)
-                best = min(((float(np.linalg.norm(
-                    c - self.geo.centre(xr, (mr * T).astype(np.int8)))), rid)
-                    for rid, (xr, mr) in refs.items() if rid not in used),
-                    default=(math.inf, ""))
+                best = min(((_norm(c - cr), rid) for rid, cr in centres.items()
+                            if rid not in used), default=(math.inf, ""))
                 if best[0] < ASSOC:
                     used.add(best[1])
                     pairs.append((best[1], bid))
