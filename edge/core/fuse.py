@@ -253,7 +253,11 @@ class Fusion:
         frames they need (with four people or more there are more pairings than places)."""
         pairs = [(rid, bid) for rid in refs for bid in bodies]
         if len(pairs) > MAX_CANDIDATES:
-            pairs = self._likely(refs, bodies, pairs)
+            pairs = observe.alike(correct.tables(self.topo), pairs,
+                                  {rid: x for rid, (x, _m) in refs.items()},
+                                  {rid: m for rid, (_x, m) in refs.items()},
+                                  {bid: x for bid, (x, _s, _v) in bodies.items()},
+                                  {bid: st == T for bid, (_x, st, _v) in bodies.items()})
         for key in pairs:
             cand = s.candidates.get(key)
             if cand is None:
@@ -272,26 +276,6 @@ class Fusion:
                 s.calib.absorb(cand)
                 s.candidates.clear()
                 return
-
-    def _likely(self, refs: dict[str, tuple[Array, npt.NDArray[np.bool_]]],
-                bodies: dict[str, tuple[Array, States, Array | None]],
-                pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
-        """``pairs`` ordered by how alike the two bodies' bone lengths are (the median
-        difference over the bones both track; pairings without one come last)."""
-        tb = correct.tables(self.topo)
-
-        def lengths(x: Array, ok: npt.NDArray[np.bool_]) -> tuple[Array, npt.NDArray[np.bool_]]:
-            bones = x[tb.child_sel] - x[tb.parent]
-            return np.sqrt((bones * bones).sum(-1)), ok[tb.child_sel] & ok[tb.parent]
-
-        ref_l = {rid: lengths(x, m) for rid, (x, m) in refs.items()}
-        obs_l = {bid: lengths(x, st == T) for bid, (x, st, _v) in bodies.items()}
-
-        def mismatch(key: tuple[str, str]) -> float:
-            (lr, okr), (lo, oko) = ref_l[key[0]], obs_l[key[1]]
-            both = okr & oko
-            return median(np.abs(lr - lo)[both]) if both.sum() >= 4 else math.inf
-        return sorted(pairs, key=mismatch)
 
     # -- association ---------------------------------------------------------------------
     @staticmethod

@@ -11,13 +11,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from edge.core.calibrate import Calibration
+from edge.core.calibrate import Calibration, median
+from edge.core.correct import Tables
 from edge.core.frame import T
 from edge.core.rigsolve import cross
 from edge.core.topology import Topology
 
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
+Mask = npt.NDArray[np.bool_]
 
 ALONG = 1.5  # noise along a sensor's viewing ray, relative to across it
 FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
@@ -162,3 +164,23 @@ def velocity(seen: Seen | None) -> Array | None:
     v[(s0 != T) | (seen.state != T) | (np.linalg.norm(v, axis=-1) > 5.0)] = 0.0
     return v
 
+
+def alike(tb: Tables, pairs: list[tuple[str, str]], ref: dict[str, Array],
+          ref_ok: dict[str, Mask], obs: dict[str, Array], obs_ok: dict[str, Mask]
+          ) -> list[tuple[str, str]]:
+    """``pairs`` (reference body, this sensor's body) ordered by how alike the two bodies'
+    bone lengths are — a person's own, whatever the viewpoint: the median difference over the
+    bones both track (at least four; pairings without them come last)."""
+    def lengths(x: Array, ok: Mask) -> tuple[Array, Mask]:
+        bones = x[tb.child_sel] - x[tb.parent]
+        return np.sqrt((bones * bones).sum(-1)), ok[tb.child_sel] & ok[tb.parent]
+
+    a = {k: lengths(x, ref_ok[k]) for k, x in ref.items()}
+    b = {k: lengths(x, obs_ok[k]) for k, x in obs.items()}
+
+    def mismatch(key: tuple[str, str]) -> float:
+        (la, oka), (lb, okb) = a[key[0]], b[key[1]]
+        both = oka & okb
+        return median(np.abs(la - lb)[both]) if np.count_nonzero(both) >= 4 else math.inf
+
+    return sorted(pairs, key=mismatch)
