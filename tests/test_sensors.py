@@ -347,7 +347,9 @@ def test_no_burst_of_stale_frames_after_a_stall(broker_factory: Callable[..., Br
     assert after, "nothing after the stall"
     t_first = after[0][0]
     burst = [a for a, _ in after if a - t_first < 0.02]  # back to back: 30 Hz is 33 ms apart
-    assert len(burst) <= 2, f"{len(burst)} frames within 20 ms after the stall"
+    # the frame in flight, the newest one, and on a loaded machine perhaps a fresh third offered
+    # while the second's PUBACK was on its way (one CI run): never the ~45 of the stall
+    assert len(burst) <= 3, f"{len(burst)} frames within 20 ms after the stall"
     frames = [frame.parse(p) for _, p in after]
     # the sensor-clock gap across the stall: the frames captured during it were never sent
     gaps = np.diff([frame.parse(warm[-1][1]).t] + [f.t for f in frames])
