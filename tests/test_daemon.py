@@ -333,4 +333,3 @@ def test_tuning_the_smoothing_changes_jitter_and_survives_a_restart(
         assert info["pipeline"]["blend"] == 0.1
     finally:
         d.stop()
-

@@ -36,16 +36,17 @@ Mask = npt.NDArray[np.bool_]
 LOOSE = 1e6  # σ_b (m) of a bone not held (no length learned yet)
 
 try:  # the gufunc np.linalg.solve calls for one right-hand side per matrix, without its
-    # checks and wrapping: half the cost of a (6,24,24) solve. M here is symmetric positive
-    # definite (Σ > 0 on its diagonal), so the check for a singular matrix is never needed.
+    # checks and wrapping: half the cost of a (6,24,24) solve. For symmetric positive definite
+    # stacks only — the fit's (Σ > 0 on its diagonal) and the fusion's information matrices
+    # (a ridge on theirs) — where the check for a singular matrix is never needed.
     from numpy.linalg._umath_linalg import solve1 as _solve1
 
-    def _solve(M: Array, r: Array) -> Array:
+    def solve(M: Array, r: Array) -> Array:
         """x with M x = r, for stacks M (K,B,B) and r (K,B)."""
         x: Array = _solve1(M, r, signature="dd->d")
         return x
 except ImportError:  # pragma: no cover - a numpy without it
-    def _solve(M: Array, r: Array) -> Array:
+    def solve(M: Array, r: Array) -> Array:
         """x with M x = r, for stacks M (K,B,B) and r (K,B)."""
         x = np.linalg.solve(M, r[..., None])[..., 0]
         return np.asarray(x, dtype=np.float64)
@@ -88,7 +89,7 @@ def fit_lengths(pos: Array, w: Array, L: Array, sigma: Array, tb: Tables,
         u = bones / np.maximum(ln, 1e-9)[..., None]
         M = nwn * np.matmul(u, np.swapaxes(u, -1, -2))  # (N W Nᵀ) ⊙ (U Uᵀ)
         M.reshape(len(M), B * B)[:, ::B + 1] += stiff  # the diagonal, as a view
-        lam = _solve(M, ln - L)  # (A W Aᵀ + Σ) λ = ℓ − L
+        lam = solve(M, ln - L)  # (A W Aᵀ + Σ) λ = ℓ − L
         out = out - w[..., None] * np.matmul(inc.T, lam[..., None] * u)  # δ = −W Aᵀ λ
     if pinned is not None:
         out = np.where(pinned[..., None], pos, out)

@@ -30,9 +30,9 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import correct, observe, smooth, topology
+from edge.core import observe, smooth, topology
 from edge.core.calibrate import Calibration, median, mirror_index
-from edge.core.fit import _solve
+from edge.core.fit import solve
 from edge.core.frame import Body, Frame, I, N, T
 from edge.core.observe import ALONG, Seen, Stream, Track
 from edge.core.pipeline import SensorPipeline
@@ -57,11 +57,7 @@ HISTORY = 1.0  # s of reference frames kept for pairing
 MAX_CANDIDATES = 12  # candidate pairings of body ids kept per sensor before its pose is known
 CANDIDATE_FRAMES = 300  # co-observations each candidate keeps
 CANDIDATE_CHANCE = 20.0  # s: a candidate that has not fitted by then makes room for another
-
-
-def _norm(v: Array) -> float:
-    """|v| of one 3-vector (what np.linalg.norm gives, at a fraction of its cost)."""
-    return math.sqrt(float(v @ v))
+CANDIDATE_FED = 1.0  # s: a candidate given no frame for this long makes room too
 
 
 class Fusion:
@@ -229,7 +225,7 @@ class Fusion:
                        for rid, (xr, mr) in refs.items()}
             for bid, (x, st, _v) in bodies.items():
                 c = self.geo.centre(calib.pose.apply(x), st)
-                best = min(((_norm(c - cr), rid) for rid, cr in centres.items()
+                best = min(((observe.norm(c - cr), rid) for rid, cr in centres.items()
                             if rid not in used), default=(math.inf, ""))
                 if best[0] < ASSOC:
                     used.add(best[1])
@@ -253,17 +249,15 @@ class Fusion:
         frames they need (with four people or more there are more pairings than places)."""
         pairs = [(rid, bid) for rid in refs for bid in bodies]
         if len(pairs) > MAX_CANDIDATES:
-            pairs = observe.alike(correct.tables(self.topo), pairs,
-                                  {rid: x for rid, (x, _m) in refs.items()},
-                                  {rid: m for rid, (_x, m) in refs.items()},
-                                  {bid: x for bid, (x, _s, _v) in bodies.items()},
-                                  {bid: st == T for bid, (_x, st, _v) in bodies.items()})
+            pairs = observe.alike(self.topo, pairs, refs,
+                                  {bid: (x, st == T) for bid, (x, st, _v) in bodies.items()})
         for key in pairs:
             cand = s.candidates.get(key)
             if cand is None:
                 if len(s.candidates) >= MAX_CANDIDATES:
                     done = [k for k, c in s.candidates.items()
-                            if now - c.last_added > 1.0 or now - c.first_added > CANDIDATE_CHANCE]
+                            if now - c.last_added > CANDIDATE_FED
+                            or now - c.first_added > CANDIDATE_CHANCE]
                     if not done:
                         continue
                     del s.candidates[min(done, key=lambda k: s.candidates[k].last_added)]
@@ -307,14 +301,14 @@ class Fusion:
             had = linked.get(bid)
             if had is not None:
                 others = self._others_centre(self.tracks[had], s.name)
-                if others is None or _norm(c - others) < SPLIT:
+                if others is None or observe.norm(c - others) < SPLIT:
                     continue
                 del self.tracks[had].links[s.name]
             best, best_d = None, ASSOC
             for tid2, tr in self.tracks.items():
                 if s.name in tr.links or tr.centre is None:
                     continue
-                d = _norm(c - tr.centre)
+                d = observe.norm(c - tr.centre)
                 if d < best_d:
                     best, best_d = tid2, d
             if best is None:
@@ -423,7 +417,7 @@ class Fusion:
             info += m
             vec += np.einsum("jik,jk->ji", m, x)
             np.maximum(best, _RANK[st], out=best)
-        xyz: Array = _solve(info + 1e-12 * eye[None], vec)
+        xyz: Array = solve(info + 1e-12 * eye[None], vec)
         state = np.where(best == 2, T, np.where(best == 1, I, N)).astype(np.int8)
         return xyz, state
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from edge.core import correct
 from edge.core.calibrate import Calibration, median
-from edge.core.correct import Tables
 from edge.core.frame import T
 from edge.core.rigsolve import cross
 from edge.core.topology import Topology
@@ -104,13 +104,13 @@ class Geometry:
                 seen_feet += 1
         up = x[self.up_j] - x[self.origin_j]
         across = x[self.shoulders[1]] - x[self.shoulders[0]]
-        nu = math.sqrt(float(up @ up))
+        nu = norm(up)
         if nu < 1e-6 or not feet.any():
             return
         up /= nu
         forward = cross(up, across)  # the way the labels say the chest faces
         feet -= (feet @ up) * up
-        nf, nw = math.sqrt(float(feet @ feet)), math.sqrt(float(forward @ forward))
+        nf, nw = norm(feet), norm(forward)
         if nf < 0.03 or nw < 1e-6:
             return
         seen.agree = float(forward @ feet) / (nf * nw)
@@ -123,7 +123,7 @@ class Geometry:
         across = raw[self.shoulders[1]] - raw[self.shoulders[0]]
         normal = cross(across, up - o)
         ray = (o + up) / 2.0
-        nn, nr = math.sqrt(float(normal @ normal)), math.sqrt(float(ray @ ray))
+        nn, nr = norm(normal), norm(ray)
         if nn < 1e-9 or nr < 1e-9:
             return np.ones(len(raw))
         c2 = (float(normal @ ray) / (nn * nr)) ** 2
@@ -165,22 +165,28 @@ def velocity(seen: Seen | None) -> Array | None:
     return v
 
 
-def alike(tb: Tables, pairs: list[tuple[str, str]], ref: dict[str, Array],
-          ref_ok: dict[str, Mask], obs: dict[str, Array], obs_ok: dict[str, Mask]
-          ) -> list[tuple[str, str]]:
+def alike(topo: Topology, pairs: list[tuple[str, str]], ref: dict[str, tuple[Array, Mask]],
+          obs: dict[str, tuple[Array, Mask]]) -> list[tuple[str, str]]:
     """``pairs`` (reference body, this sensor's body) ordered by how alike the two bodies'
     bone lengths are — a person's own, whatever the viewpoint: the median difference over the
-    bones both track (at least four; pairings without them come last)."""
-    def lengths(x: Array, ok: Mask) -> tuple[Array, Mask]:
-        bones = x[tb.child_sel] - x[tb.parent]
-        return np.sqrt((bones * bones).sum(-1)), ok[tb.child_sel] & ok[tb.parent]
-
-    a = {k: lengths(x, ref_ok[k]) for k, x in ref.items()}
-    b = {k: lengths(x, obs_ok[k]) for k, x in obs.items()}
+    bones both track (at least four; pairings without them come last). ``ref`` and ``obs``:
+    each body's positions (J,3) and the joints it tracks (J,)."""
+    bodies = [*ref.values(), *obs.values()]
+    length = correct.lengths(correct.bone_vectors(np.stack([x for x, _ in bodies]), topo))
+    ok = np.stack([m for _, m in bodies])
+    seen = ok[:, topo.child_sel] & ok.take(topo.bone_parent, axis=1)
+    row = {**{("r", k): i for i, k in enumerate(ref)},
+           **{("o", k): len(ref) + i for i, k in enumerate(obs)}}
 
     def mismatch(key: tuple[str, str]) -> float:
-        (la, oka), (lb, okb) = a[key[0]], b[key[1]]
-        both = oka & okb
-        return median(np.abs(la - lb)[both]) if np.count_nonzero(both) >= 4 else math.inf
+        i, j = row["r", key[0]], row["o", key[1]]
+        both = seen[i] & seen[j]
+        return (median(np.abs(length[i] - length[j])[both]) if np.count_nonzero(both) >= 4
+                else math.inf)
 
     return sorted(pairs, key=mismatch)
+
+
+def norm(v: Array) -> float:
+    """|v| of one 3-vector (what np.linalg.norm gives, at a fraction of its cost)."""
+    return math.sqrt(float(v @ v))
