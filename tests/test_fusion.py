@@ -29,7 +29,7 @@ from test_viewer import info as viewer_info
 import edge
 from edge import config, fusion, importers
 from edge.cli import cli
-from edge.core import clean, frame, fuse, topology
+from edge.core import clean, frame, fuse, observe, topology
 from edge.core.calibrate import Pose, angle_deg, kabsch, mirror_index
 from edge.core.frame import Body, F, Frame, T
 from edge.core.recording import Record
@@ -107,6 +107,43 @@ def pose_error(fu: fuse.Fusion, sensor: str, true: Pose) -> tuple[float, float]:
 
 
 B_POSE = Pose(rot("y", 90.0), np.array([2.2, 0.1, 2.4]))
+
+
+def test_per_body_measures_of_a_frame_are_each_body_s_own() -> None:
+    """Visibility, facing and noise are worked out for all of a frame's bodies at once; each
+    body's answer is the one it gets alone, and says what that body shows the sensor."""
+    topo = topology.get()
+    geo = observe.Geometry(topo)
+    _t, xyz, st = clip(2.0)
+    ix = topo.index
+    base = xyz[0] - xyz[0][ix["SpineBase"]] + np.array([0.0, 0.0, 2.5])  # 2.5 m in front
+    mirrored = base[MIRROR]  # left and right labelled the other way round
+    side_on = (base - base[ix["SpineBase"]]) @ rot("y", 90.0).T + base[ix["SpineBase"]]
+    no_shoulders = st[0].copy()
+    no_shoulders[ix["ShoulderLeft"]] = 1  # inferred
+    raw = np.stack([base, mirrored, side_on, base])
+    states = np.stack([st[0], st[0][MIRROR], st[0], no_shoulders])
+    side = geo.side(raw)
+    agree, feet = geo.facing(raw, states)
+    for k in range(len(raw)):  # batching mixes no bodies
+        alone = geo.facing(raw[k:k + 1], states[k:k + 1])
+        assert np.array_equal(geo.side(raw[k:k + 1])[0], side[k])
+        assert (alone[0][0], alone[1][0]) == (agree[k], feet[k])
+    facing_it = float(np.max(np.abs(side[0] - 1.0)))
+    assert facing_it < 0.2, side[0]  # facing the sensor: every joint counts (nearly) fully
+    assert side[2].min() < 0.5 < side[2].max()  # side-on: the far side counts less
+    assert agree[0] * agree[1] < 0.0 and feet[0] > 0.0  # a mirror image disagrees with the feet
+    assert feet[3] == 0.0  # shoulders not both tracked: no say
+    # noise: a body whose three measurements span too long keeps its estimate; one that
+    # moved off the line through its neighbours gets a larger one
+    var = np.full((2, 25), 1e-5)
+    jolt = base + np.array([0.0, 0.02, 0.0])
+    a = (np.stack([base, base]), np.stack([st[0]] * 2), np.array([0.0, 0.0]))
+    b = (np.stack([jolt, jolt]), np.stack([st[0]] * 2), np.array([0.05, 0.05]))
+    c = (np.stack([base, base]), np.stack([st[0]] * 2), np.array([0.1, 0.5]))
+    observe.noise(var, a, b, c)
+    tracked = st[0] == T
+    assert np.all(var[0][tracked] > 1e-5) and np.all(var[1] == 1e-5)
 
 
 def test_kabsch_recovers_a_rigid_motion_and_never_a_reflection() -> None:

@@ -159,7 +159,7 @@ class Calibration:
         this sensor's joint velocities (for the time lag between the two sensors)."""
         both = ref_ok & obs_ok
         swapped = ref_ok & obs_ok[self.mirror]
-        if max(int(both.sum()), int(swapped.sum())) < MIN_JOINTS:
+        if max(np.count_nonzero(both), np.count_nonzero(swapped)) < MIN_JOINTS:
             return
         if self.pose is not None:
             self._watch(ref, obs, both, swapped, now)
@@ -183,10 +183,10 @@ class Calibration:
         if self.pose is None:
             return math.nan
         pred = self.pose.apply(obs)
-        d = np.linalg.norm(pred - ref, axis=-1)
-        ds = np.linalg.norm(pred[self.mirror] - ref, axis=-1)
-        a = median(d[both]) if both.any() else math.inf
-        b = median(ds[swapped]) if swapped.any() else math.inf
+        off = np.array([pred, pred[self.mirror]]) - ref  # as labelled, and swapped
+        d, ds = np.sqrt(np.einsum("...i,...i->...", off, off))
+        a = median(d[both]) if np.count_nonzero(both) else math.inf
+        b = median(ds[swapped]) if np.count_nonzero(swapped) else math.inf
         return min(a, b)
 
     def _watch(self, ref: Array, obs: Array, both: Mask, swapped: Mask, now: float) -> None:

@@ -147,33 +147,22 @@ class Fusion:
 
     def _observe(self, s: Stream, bodies: dict[str, tuple[Array, States]], t: float,
                  arrival: float) -> None:
-        """Update what ``s`` sees of each body: noise, visibility, reference-space position."""
+        """Update what ``s`` sees of each body: noise, visibility, reference-space position,
+        for all the frame's bodies at once."""
         pose = None if s.calib is None else (s.calib.pose if s.calib.usable else None)
         for bid in [b for b in s.bodies if b not in bodies]:
             if arrival - s.bodies[bid].arrived > self.cfg.pipeline.timeout:
                 del s.bodies[bid]
-        for bid, (raw, st) in bodies.items():
-            old = s.bodies.get(bid)
-            seen = Seen(raw, st, t, arrived=arrival)
-            seen.var = (old.var.copy() if old is not None and old.var is not None else
-                        np.full(len(raw), self.cfg.pipeline.noise_tracked ** 2))
-            if old is not None and old.prev is not None:
-                observe.noise(seen.var, old.prev, (old.raw, old.state, old.t), (raw, st, t))
-            seen.prev = (old.raw, old.state, old.t) if old is not None else None
-            seen.side = self.geo.side(raw)
-            self.geo.facing(seen)
-            if pose is not None or s.calib is None:
-                seen.xyz = raw.copy() if pose is None else pose.apply(raw)
-                seen.v = np.zeros_like(raw)
-                if old is not None and old.xyz is not None and old.v is not None and (
-                        t - old.t) > 1e-3:
-                    both = (st == T) & (old.state == T)
-                    sample = (seen.xyz - old.xyz) / (t - old.t)
-                    speed = np.linalg.norm(sample, axis=-1)
-                    both &= speed < 5.0
-                    g = min(1.0, 0.4 * (t - old.t) * 30.0)
-                    seen.v = np.where(both[:, None], old.v + g * (sample - old.v), 0.8 * old.v)
-            s.bodies[bid] = seen
+        if not bodies:
+            return
+        ids = list(bodies)
+        to_ref = None if pose is None and s.calib is not None else (
+            np.copy if pose is None else pose.apply)
+        seen = observe.see(self.geo, [s.bodies.get(bid) for bid in ids],
+                           np.array([bodies[bid][0] for bid in ids]),
+                           np.array([bodies[bid][1] for bid in ids]), t, arrival,
+                           self.cfg.pipeline.noise_tracked ** 2, to_ref)
+        s.bodies.update(zip(ids, seen, strict=True))
 
     # -- calibration ---------------------------------------------------------------------
     def _calibrate(self, s: Stream, rx: float, bodies: dict[str, tuple[Array, States]],
@@ -295,9 +284,9 @@ class Fusion:
         linked: dict[str, int] = {bid: tid for tid, tr in self.tracks.items()
                   for n, bid in tr.links.items() if n == s.name}
         for bid, seen in s.bodies.items():
-            if seen.xyz is None or seen.arrived != now:
+            if seen.centre is None or seen.arrived != now:
                 continue
-            c = self.geo.centre(seen.xyz, seen.state)
+            c = seen.centre
             had = linked.get(bid)
             if had is not None:
                 others = self._others_centre(self.tracks[had], s.name)
@@ -345,41 +334,42 @@ class Fusion:
         okm = seen.state[self.mirror] == T
         if np.count_nonzero(ok) < 4 or np.count_nonzero(okm) < 4:
             return was
-        off, offm = seen.xyz - last, seen.xyz[self.mirror] - last
-        d = median(np.sqrt(smooth.dot(off, off))[ok])
-        dm = median(np.sqrt(smooth.dot(offm, offm))[okm])
+        off = np.array([seen.xyz, seen.xyz[self.mirror]]) - last  # as labelled, and swapped
+        dist = np.sqrt(smooth.dot(off, off))
+        d, dm = median(dist[0][ok]), median(dist[1][okm])
         if was:
             return not d < dm - SWAP_MARGIN
         return dm < d - SWAP_MARGIN
 
-    def _others(self, tr: Track, skip: str) -> Array | None:
-        """The mean pose of a track as the sensors other than ``skip`` see it (their labels
-        already put right), or None."""
-        xs = [b.xyz[self.mirror] if tr.swap.get(n, False) else b.xyz
-              for n, bid in tr.links.items() if n != skip
-              for b in [self.streams[n].bodies.get(bid)] if b is not None and b.xyz is not None]
-        return np.mean(xs, axis=0) if xs else None
-
     def _others_centre(self, tr: Track, skip: str) -> Array | None:
-        cs = [self.geo.centre(b.xyz, b.state) for n, bid in tr.links.items() if n != skip
-              for b in [self.streams[n].bodies.get(bid)] if b is not None and b.xyz is not None]
-        return np.mean(cs, axis=0) if cs else None
+        cs = [b.centre for n, bid in tr.links.items() if n != skip
+              for b in [self.streams[n].bodies.get(bid)] if b is not None and b.centre is not None]
+        if len(cs) <= 1:  # (the usual: one other sensor; the mean of one is itself)
+            return cs[0] if cs else None
+        mean: Array = np.add.reduce(np.array(cs)) / len(cs)
+        return mean
 
     # -- fusion --------------------------------------------------------------------------
     def _frame(self, t: float) -> Frame | None:
-        bodies: list[Body] = []
+        tids: list[int] = []
+        parts: list[list[tuple[Stream, Seen, bool]]] = []
         for tid, tr in sorted(self.tracks.items()):
-            parts = [(self.streams[n], seen, tr.swap.get(n, False))
-                     for n, bid in sorted(tr.links.items())
-                     for seen in [self.streams[n].bodies.get(bid)]
-                     if seen is not None and seen.xyz is not None and t - seen.t <= STALE
-                     and not self._suspect(self.streams[n])]
-            if not parts:
-                continue
+            mine = [(self.streams[n], seen, tr.swap.get(n, False))
+                    for n, bid in sorted(tr.links.items())
+                    for seen in [self.streams[n].bodies.get(bid)]
+                    if seen is not None and seen.xyz is not None and t - seen.t <= STALE
+                    and not self._suspect(self.streams[n])]
+            if mine:
+                tids.append(tid)
+                parts.append(mine)
+        bodies: list[Body] = []
+        if tids:
             xyz, state = self._combine(parts, t)
-            tr.centre = self.geo.centre(xyz, state)
-            tr.xyz = xyz
-            bodies.append(Body(str(tid), xyz, state))
+            for k, tid in enumerate(tids):
+                tr = self.tracks[tid]
+                tr.centre = self.geo.centre(xyz[k], state[k])
+                tr.xyz = xyz[k]
+                bodies.append(Body(str(tid), xyz[k], state[k]))
         room = max(self.cfg.pipeline.max_bodies - len(bodies), 0)
         bodies += [Body(str(tid)) for tid in self.ended[:room]]
         self.ended = self.ended[room:]
@@ -388,38 +378,60 @@ class Fusion:
         self.seq += 1
         return Frame(self.seq, t, tuple(bodies))
 
-    def _combine(self, parts: list[tuple[Stream, Seen, bool]], t: float
-                 ) -> tuple[Array, States]:
-        """Information-weighted mean of each joint over the sensors (``parts``) at time ``t``."""
+    def _combine(self, parts: list[list[tuple[Stream, Seen, bool]]], t: float
+                 ) -> tuple[Array, npt.NDArray[np.int8]]:
+        """Information-weighted mean of each joint over the sensors at time ``t``, for K
+        tracks at once (``parts[k]``: what each sensor saw of track k): positions (K,J,3)
+        and states (K,J). Every sensor's measurement of every track is weighed in one pass;
+        each track's information is then summed over its sensors in their order."""
+        flat = [p for mine in parts for p in mine]
         J = self.topo.n_joints
-        info = np.zeros((J, 3, 3))
-        vec = np.zeros((J, 3))
-        best = np.zeros(J, dtype=np.int8)
+        dt = np.array([min(max(t - seen.t, 0.0), MAX_AHEAD) for _s, seen, _w in flat])
+        xyz = np.array([seen.xyz for _s, seen, _w in flat])  # (P,J,3)
+        vel = np.array([seen.v for _s, seen, _w in flat])
+        x = xyz + vel * dt[:, None, None]
+        perm = np.array([self.mirror if swap else np.arange(J) for _s, _seen, swap in flat])
+        rows = np.arange(len(flat))[:, None]
+        x = x[rows, perm]
+        var = np.array([seen.var for _s, seen, _w in flat])[rows, perm]  # (P,J)
+        side = np.array([seen.side for _s, seen, _w in flat])[rows, perm]
+        st = np.array([seen.state for _s, seen, _w in flat])[rows, perm]
+        origin = np.array([np.zeros(3) if s.calib is None or s.calib.pose is None
+                           else s.calib.pose.translation for s, _seen, _w in flat])
+        ray = x - origin[:, None, :]
+        ray /= np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-9)
+        stale = ((VEL_SIGMA * dt) ** 2)[:, None]
+        base = var + stale
         a = ALONG * ALONG - 1.0
+        va = var * a
+        k = va / (base + va)
+        w = _WEIGHT[st] * side
         eye = np.eye(3)
-        for s, seen, swap in parts:
-            assert seen.xyz is not None and seen.v is not None
-            assert seen.var is not None and seen.side is not None
-            dt = min(max(t - seen.t, 0.0), MAX_AHEAD)
-            x = seen.xyz + seen.v * dt
-            p = self.mirror if swap else slice(None)
-            x, var, side, st = x[p], seen.var[p], seen.side[p], seen.state[p]
-            origin = (np.zeros(3) if s.calib is None or s.calib.pose is None
-                      else s.calib.pose.translation)
-            ray = x - origin
-            ray /= np.maximum(np.linalg.norm(ray, axis=-1, keepdims=True), 1e-9)
-            stale = (VEL_SIGMA * dt) ** 2
-            base = var + stale
-            k = var * a / (base + var * a)
-            w = _WEIGHT[st] * side
-            m = (eye[None] - k[:, None, None] * (ray[:, :, None] * ray[:, None, :])) * (
-                w / base)[:, None, None]
-            info += m
-            vec += np.einsum("jik,jk->ji", m, x)
-            np.maximum(best, _RANK[st], out=best)
-        xyz: Array = solve(info + 1e-12 * eye[None], vec)
+        m = (eye - k[..., None, None] * (ray[..., :, None] * ray[..., None, :])) * (
+            w / base)[..., None, None]  # (P,J,3,3)
+        mx = np.einsum("pjik,pjk->pji", m, x)
+        rank = _RANK[st]
+        K, n = len(parts), len(parts[0])
+        if all(len(mine) == n for mine in parts):  # (the usual: every track seen alike)
+            m, mx = m.reshape(K, n, J, 3, 3), mx.reshape(K, n, J, 3)
+            info, vec = m[:, 0] + 0.0, mx[:, 0] + 0.0  # (+ 0.0: the sums start at +0.0)
+            for q in range(1, n):  # in each track's sensor order
+                info += m[:, q]
+                vec += mx[:, q]
+            best = rank.reshape(K, n, J).max(axis=1)
+        else:
+            info, vec = np.zeros((K, J, 3, 3)), np.zeros((K, J, 3))
+            best = np.zeros((K, J), dtype=np.int8)
+            i = 0
+            for kk, mine in enumerate(parts):
+                for _ in mine:
+                    info[kk] += m[i]
+                    vec[kk] += mx[i]
+                    np.maximum(best[kk], rank[i], out=best[kk])
+                    i += 1
+        out: Array = solve(info + 1e-12 * eye, vec)
         state = np.where(best == 2, T, np.where(best == 1, I, N)).astype(np.int8)
-        return xyz, state
+        return out, state
 
     # -- output --------------------------------------------------------------------------
     def tick(self, now: float) -> Frame | None:

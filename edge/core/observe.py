@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
-from edge.core import correct
+from edge.core import correct, smooth
 from edge.core.calibrate import Calibration, median
 from edge.core.frame import T
 from edge.core.rigsolve import cross
@@ -36,6 +37,7 @@ class Seen:
     state: States
     t: float  # capture time on the reference clock
     xyz: Array | None = None  # (J,3) reference space (None: sensor not calibrated)
+    centre: Array | None = None  # (3,) its torso centre there (``Geometry.centre``)
     v: Array | None = None  # (J,3) reference space, m/s
     var: Array | None = None  # (J,) noise variance across the ray, m²
     side: Array | None = None  # (J,) visibility weight from how side-on the body is
@@ -82,77 +84,142 @@ class Geometry:
     def __init__(self, topo: Topology) -> None:
         ix = topo.index
         fj = topo.frame_joints
-        self.torso = np.array([ix[j] for j in TORSO if j in ix])
+        self.torso = [ix[j] for j in TORSO if j in ix]
         self.origin_j, self.up_j = fj[0], fj[1]
         self.shoulders = (ix.get("ShoulderLeft", fj[2]), ix.get("ShoulderRight", fj[3]))
         self.feet = [(ix[a], ix[f]) for a, f in (("AnkleLeft", "FootLeft"),
                                                  ("AnkleRight", "FootRight"))
                      if a in ix and f in ix]
 
-    def facing(self, seen: Seen) -> None:
-        """Does the labelling look mirrored? A Kinect that sees a person's back labels them as
-        if they faced it; the feet (ankle → foot, whatever their labels) still point the way the
-        person faces. ``agree`` < 0: mirrored, ``feet`` its weight (the feet seen)."""
-        x, st = seen.raw, seen.state
-        if st[self.shoulders[0]] != T or st[self.shoulders[1]] != T:
-            return
-        feet = np.zeros(3)
-        seen_feet = 0
+    def facing(self, raw: Array, st: States) -> tuple[Array, Array]:
+        """Do the labellings of K bodies (``raw`` (K,J,3), ``st`` (K,J)) look mirrored? A
+        Kinect that sees a person's back labels them as if they faced it; the feet (ankle →
+        foot, whatever their labels) still point the way the person faces. Returns (K,)
+        ``agree`` (< 0: mirrored) and ``feet``, its weight (0: the shoulders or feet not seen,
+        or the body too bunched to tell)."""
+        s0, s1 = self.shoulders
+        feet = np.zeros((len(raw), 3))
+        seen_feet = np.zeros(len(raw))
         for ankle, foot in self.feet:
-            if st[ankle] == T and st[foot] == T:
-                feet += x[foot] - x[ankle]
-                seen_feet += 1
-        up = x[self.up_j] - x[self.origin_j]
-        across = x[self.shoulders[1]] - x[self.shoulders[0]]
-        nu = norm(up)
-        if nu < 1e-6 or not feet.any():
-            return
-        up /= nu
+            both = (st[:, ankle] == T) & (st[:, foot] == T)
+            feet += np.where(both[:, None], raw[:, foot] - raw[:, ankle], 0.0)
+            seen_feet += both
+        up = raw[:, self.up_j] - raw[:, self.origin_j]
+        across = raw[:, s1] - raw[:, s0]
+        nu = np.sqrt(smooth.dot(up, up))
+        ok = (st[:, s0] == T) & (st[:, s1] == T) & (nu >= 1e-6) & (feet != 0.0).any(axis=1)
+        up /= np.where(ok, nu, 1.0)[:, None]
         forward = cross(up, across)  # the way the labels say the chest faces
-        feet -= (feet @ up) * up
-        nf, nw = norm(feet), norm(forward)
-        if nf < 0.03 or nw < 1e-6:
-            return
-        seen.agree = float(forward @ feet) / (nf * nw)
-        seen.feet = seen_feet / 2.0
+        feet -= smooth.dot(feet, up)[:, None] * up
+        nf, nw = np.sqrt(smooth.dot(feet, feet)), np.sqrt(smooth.dot(forward, forward))
+        ok &= (nf >= 0.03) & (nw >= 1e-6)
+        agree = np.where(ok, smooth.dot(forward, feet) / np.where(ok, nf * nw, 1.0), 0.0)
+        return agree, np.where(ok, seen_feet / 2.0, 0.0)
 
     def side(self, raw: Array) -> Array:
-        """(J,) visibility: 1 facing the sensor (or the back to it); side-on, the joints on the
-        far side of the body count ``FAR_WEIGHT``."""
-        o, up = raw[self.origin_j], raw[self.up_j]
-        across = raw[self.shoulders[1]] - raw[self.shoulders[0]]
+        """(K,J) visibility of K bodies' joints (``raw`` (K,J,3)): 1 facing the sensor (or
+        the back to it); side-on, the joints on the far side of the body count
+        ``FAR_WEIGHT``."""
+        o, up = raw[:, self.origin_j], raw[:, self.up_j]
+        across = raw[:, self.shoulders[1]] - raw[:, self.shoulders[0]]
         normal = cross(across, up - o)
-        ray = (o + up) / 2.0
-        nn, nr = norm(normal), norm(ray)
-        if nn < 1e-9 or nr < 1e-9:
-            return np.ones(len(raw))
-        c2 = (float(normal @ ray) / (nn * nr)) ** 2
-        far = ((raw - (o + up) / 2.0) @ (ray / nr)) > 0.05
-        out: Array = np.where(far, c2 + (1.0 - c2) * FAR_WEIGHT, 1.0)
+        mid = (o + up) / 2.0
+        nn, nr = np.sqrt(smooth.dot(normal, normal)), np.sqrt(smooth.dot(mid, mid))
+        ok = (nn >= 1e-9) & (nr >= 1e-9)
+        c2 = (smooth.dot(normal, mid) / np.where(ok, nn * nr, 1.0)) ** 2
+        ray = mid / np.where(ok, nr, 1.0)[:, None]
+        far = smooth.dot(raw - mid[:, None, :], ray[:, None, :]) > 0.05
+        far &= ok[:, None]
+        out: Array = np.where(far, (c2 + (1.0 - c2) * FAR_WEIGHT)[:, None], 1.0)
         return out
 
     def centre(self, xyz: Array, state: States) -> Array:
-        ok = state[self.torso] == T
-        pts = xyz[self.torso][ok] if ok.any() else xyz[self.torso]
-        c: Array = pts.sum(axis=0) / len(pts)  # the mean, without np.mean's machinery
-        return c
+        """The mean of the torso joints the sensor tracked (of all of them when none), in
+        plain floats: a few calls instead of a dozen numpy ones (the same sums, in order)."""
+        s, rows = state.tolist(), xyz.tolist()
+        pts = [rows[j] for j in self.torso if s[j] == T] or [rows[j] for j in self.torso]
+        x = y = z = 0.0
+        for p in pts:
+            x += p[0]
+            y += p[1]
+            z += p[2]
+        n = len(pts)
+        return np.array([x / n, y / n, z / n])
 
 
-def noise(var: Array, a: tuple[Array, States, float], b: tuple[Array, States, float],
-           c: tuple[Array, States, float]) -> None:
-    """Follow each tracked joint's noise from how far the middle of three measurements is
-    off the line through its neighbours (white noise σ: variance σ²(1 + wa² + wc²) per axis)."""
+def noise(var: Array, a: tuple[Array, States, Array], b: tuple[Array, States, Array],
+          c: tuple[Array, States, Array]) -> None:
+    """Follow K bodies' tracked joints' noise ``var`` (K,J) from how far the middle of three
+    measurements (each (K,J,3) positions, (K,J) states, (K,) times) is off the line through
+    its neighbours (white noise σ: variance σ²(1 + wa² + wc²) per axis); a body whose three
+    span more than 0.2 s (or none) keeps its estimate."""
     (xa, sa, ta), (xb, sb, tb), (xc, sc, tc) = a, b, c
     span = tc - ta
-    if span <= 1e-3 or span > 0.2:
+    fit = (span > 1e-3) & (span <= 0.2)
+    if not np.count_nonzero(fit):
         return
+    span = np.where(fit, span, 1.0)
     wa, wc = (tc - tb) / span, (tb - ta) / span
-    e = xb - (wa * xa + wc * xc)
-    ok = (sa == T) & (sb == T) & (sc == T)
-    sample = (e * e).sum(axis=-1) / ((1.0 + wa * wa + wc * wc) * (2.0 + ALONG * ALONG))
+    e = xb - (wa[:, None, None] * xa + wc[:, None, None] * xc)
+    ok = (sa == T) & (sb == T) & (sc == T) & fit[:, None]
+    sample = (e * e).sum(axis=-1) / ((1.0 + wa * wa + wc * wc) * (2.0 + ALONG * ALONG))[:, None]
     sample = np.minimum(sample, 9.0 * var)  # a glitch moves the estimate only so far
     var[ok] += NOISE_GAIN * (sample[ok] - var[ok])
-    np.clip(var, 1e-6, 0.05 ** 2, out=var)
+    var[fit] = np.clip(var[fit], 1e-6, 0.05 ** 2)
+
+
+def _stacked(m: list[tuple[Array, States, float]]) -> tuple[Array, States, Array]:
+    """K measurements (positions, states, time) as (K,J,3), (K,J), (K,) arrays."""
+    return (np.array([x for x, _s, _t in m]), np.array([s for _x, s, _t in m]),
+            np.array([t for _x, _s, t in m]))
+
+
+def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float,
+        arrival: float, r2: float, to_ref: Callable[[Array], Array] | None) -> list[Seen]:
+    """What a sensor sees of the K bodies of one frame (``raw`` (K,J,3), ``st`` (K,J),
+    captured at ``t`` on the reference clock), all at once: each body's noise (from its last
+    two measurements in ``olds`` and this one; ``r2`` m² to start with), visibility, facing,
+    and, where the sensor can be placed in the reference space (``to_ref``), its position,
+    smoothed velocity and torso centre there."""
+    K, J = st.shape
+    var = np.array([o.var if o is not None and o.var is not None else np.full(J, r2)
+                    for o in olds])  # (K,J), a copy
+    if any(o is not None and o.prev is not None for o in olds):
+        here = [(raw[k], st[k], t - 1.0) for k in range(K)]  # (a span that fits nothing,
+        # for a body without two measurements before this one)
+        before = [o.prev if o is not None and o.prev is not None else h
+                  for o, h in zip(olds, here, strict=True)]
+        last = [(o.raw, o.state, o.t) if o is not None and o.prev is not None else h
+                for o, h in zip(olds, here, strict=True)]
+        noise(var, _stacked(before), _stacked(last), (raw, st, np.full(K, t)))
+    side = geo.side(raw)
+    agree, feet = geo.facing(raw, st)
+    xyz = v = None
+    if to_ref is not None:
+        xyz = to_ref(raw)
+        v = np.zeros_like(raw)
+        moved = [k for k, o in enumerate(olds) if o is not None and o.xyz is not None
+                 and o.v is not None and (t - o.t) > 1e-3]
+        if moved:  # the velocity, followed from the joints tracked in both frames
+            prev = [o for o in olds if o is not None and o.xyz is not None and o.v is not None
+                    and (t - o.t) > 1e-3]
+            dt = t - np.array([o.t for o in prev])
+            ox, ov = np.array([o.xyz for o in prev]), np.array([o.v for o in prev])
+            both = (st[moved] == T) & (np.array([o.state for o in prev]) == T)
+            sample = (xyz[moved] - ox) / dt[:, None, None]
+            both &= np.sqrt(smooth.dot(sample, sample)) < 5.0
+            g = np.minimum(1.0, 0.4 * dt * 30.0)[:, None, None]
+            v[moved] = np.where(both[..., None], ov + g * (sample - ov), 0.8 * ov)
+    out = []
+    for k, old in enumerate(olds):
+        seen = Seen(raw[k], st[k], t, var=var[k], side=side[k], arrived=arrival,
+                    prev=(old.raw, old.state, old.t) if old is not None else None,
+                    agree=float(agree[k]), feet=float(feet[k]))
+        if xyz is not None and v is not None:
+            seen.xyz, seen.v = xyz[k], v[k]
+            seen.centre = geo.centre(seen.xyz, seen.state)
+        out.append(seen)
+    return out
 
 
 def velocity(seen: Seen | None) -> Array | None:
