@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +53,10 @@ class Fused:
     """The fused stream of a running daemon."""
 
     def __init__(self, cfg: config.Config, now: float, path: Path | None = None) -> None:
-        self.fusion = Fusion(cfg)
+        # calibrations solve in a thread of their own (taken up at a fixed instant, so the
+        # output is edge clean's): the 60 Hz loop never waits for a refinement
+        self.solver = ThreadPoolExecutor(max_workers=1, thread_name_prefix="edge-calibrate")
+        self.fusion = Fusion(cfg, runner=self.solver.submit)
         self.path = path
         self.saved_at = now
         self.dirty = False

@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -208,6 +209,37 @@ def test_a_moved_sensor_is_noticed_and_recalibrated() -> None:
     assert calib is not None and calib.moves == 1 and calib.state == "ok"
     deg, mm = pose_error(fu, "b", moved)
     assert deg < 2.0 and mm < 30.0, (deg, mm)
+
+
+def test_solving_in_a_thread_gives_the_fused_stream_of_edge_clean() -> None:
+    """The daemon refines calibrations in a thread so its 60 Hz output never waits for one;
+    a solve is taken up at a fixed instant after it began, so the fused frames are the ones
+    solving on the spot gives (edge clean), bump and recalibration included."""
+    t, xyz, st = clip(30.0)
+    moved = Pose(rot("y", 10.0) @ B_POSE.rotation, B_POSE.translation + np.array([0.15, 0, 0]))
+    recs = sorted(stream("a", t, xyz, st, seed=8)
+                  + stream("b", t, xyz, st, pose=B_POSE, clock=7.0, seed=9, bump=(14.0, moved)),
+                  key=lambda r: r.t)
+
+    def fused(fu: fuse.Fusion) -> tuple[list[str], dict[str, Any]]:
+        out, step = [], 1.0 / 60.0
+        tick = recs[0].t
+        for rec in recs:
+            while tick <= rec.t:
+                fr = fu.tick(tick)
+                if fr is not None:
+                    out.append(frame.serialize(fr).decode())
+                tick += step
+            fu.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), rec.t)
+        calib = fu.streams["b"].calib
+        assert calib is not None
+        return out, {"solves": calib.solves, "moves": calib.moves, "state": calib.state}
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        threaded = fused(fuse.Fusion(CFG, runner=pool.submit))
+    at_once = fused(fuse.Fusion(CFG))
+    assert len(at_once[0]) > 1000 and at_once[1]["solves"] >= 5 and at_once[1]["moves"] == 1
+    assert threaded == at_once
 
 
 def fused_track(records: list[Record], topic: str = "skeleton/corrected/fused"

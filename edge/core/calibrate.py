@@ -13,7 +13,12 @@ own camera space), with a mask of the joints both tracked. ``solve`` estimates t
    turned 180° or mounted upside-down is no special case.
 2. **Iteratively reweighted refinement** from the best hypothesis: per frame the better labelling,
    Cauchy weights on the joint residuals, joints beyond ``OUTLIER`` rejected.
-3. **Moved sensor.** Every new co-observation is checked against the current pose; a residual
+3. **Off the clock.** A solve started at ``t`` works on a copy of the co-observations and is
+   taken up by the first frame at or after ``t + APPLY_AFTER``; meanwhile it may run in another
+   thread (the daemon's ``runner``), so the refinement every 2 s never holds the 60 Hz output
+   back, and the result and the instant it counts from are the same either way (``edge clean``
+   solves on the spot, ``at_once``).
+4. **Moved sensor.** Every new co-observation is checked against the current pose; a residual
    that stays high for ``MOVED_FOR`` seconds means the sensor was moved: the observations from
    before are dropped and the pose is solved again from the new ones alone.
 
@@ -23,9 +28,12 @@ and keeps the state across restarts with ``export``/``restore``.
 
 from __future__ import annotations
 
+import copy
 import math
+from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, partial
 
 import numpy as np
 import numpy.typing as npt
@@ -54,6 +62,7 @@ SMOOTH = 0.5  # s: time constant of the running frame residual
 # and feet glitch and flicker most
 GROUP_WEIGHT = {"torso": 1.0, "head": 1.0, "arm": 0.6, "hand": 0.2, "leg": 0.6, "foot": 0.3}
 MAX_LAG = 0.25  # s: the largest time lag between two sensors' frames that is estimated
+APPLY_AFTER = 0.5  # s: a solve started at t is taken up at the first frame at or after t + this
 
 
 def median(v: Array) -> float:
@@ -61,6 +70,21 @@ def median(v: Array) -> float:
     s = np.sort(v)
     m = len(s) // 2
     return float(s[m]) if len(s) % 2 else float((s[m - 1] + s[m]) / 2.0)
+
+
+Runner = Callable[[Callable[[], "Calibration"]], "Future[Calibration]"]
+
+
+def at_once(fn: Callable[[], Calibration]) -> Future[Calibration]:
+    """The runner that solves on the spot (``edge clean``; the daemon passes a thread's)."""
+    done: Future[Calibration] = Future()
+    done.set_result(fn())
+    return done
+
+
+def _solved(snap: Calibration, now: float) -> Calibration:
+    snap.solve(now)
+    return snap
 
 
 @cache
@@ -114,8 +138,13 @@ class Calibration:
     back from a saved state, used until the first solve confirms or replaces it).
     """
 
-    def __init__(self, topo: Topology, seed: int = 0, capacity: int = MAX_FRAMES) -> None:
+    def __init__(self, topo: Topology, seed: int = 0, capacity: int = MAX_FRAMES,
+                 runner: Runner | None = None) -> None:
         J = topo.n_joints
+        self.runner = runner or at_once
+        # a solve under way: (taken up from this instant, the epoch it began in, its result)
+        self.pending: tuple[float, int, Future[Calibration]] | None = None
+        self.epoch = 0  # counts what makes a solve under way stale (a move, a new pose)
         self.cap = capacity
         self.mirror = mirror_index(topo)
         self.weight = np.array([GROUP_WEIGHT.get(g, 0.5) for g in topo.group])
@@ -159,6 +188,7 @@ class Calibration:
         this sensor's joint velocities (for the time lag between the two sensors)."""
         both = ref_ok & obs_ok
         swapped = ref_ok & obs_ok[self.mirror]
+        self.collect(now)
         if max(np.count_nonzero(both), np.count_nonzero(swapped)) < MIN_JOINTS:
             return
         if self.pose is not None:
@@ -175,8 +205,36 @@ class Calibration:
         self.last_added = now
         due = REFINE_EVERY if self.state == "ok" else SOLVE_EVERY
         waiting = self.suspect and self.state != "moved"  # moved or not: let _watch decide
-        if self.n >= MIN_FRAMES and now - self.solved_at >= due and not waiting:
-            self.solve(now)
+        if (self.n >= MIN_FRAMES and now - self.solved_at >= due and not waiting
+                and self.pending is None):
+            self._start(now)
+
+    def _start(self, now: float) -> None:
+        """Solve on a copy of the co-observations, by the runner; ``collect`` takes it up."""
+        snap = copy.copy(self)
+        n = self.n
+        snap.ref, snap.obs, snap.vel = self.ref[:n].copy(), self.obs[:n].copy(), self.vel[:n].copy()
+        snap.mask, snap.mask_s = self.mask[:n].copy(), self.mask_s[:n].copy()
+        snap.pending = None
+        self.solved_at = now
+        self.solves += 1
+        self.pending = (now + APPLY_AFTER, self.epoch, self.runner(partial(_solved, snap, now)))
+
+    def collect(self, now: float) -> None:
+        """Take up the solve under way once its instant has come (waiting for it if it has not
+        finished by then); dropped when the sensor was moved or given a pose meanwhile."""
+        if self.pending is not None and self.pending[1] != self.epoch:
+            self.pending = None  # stale: its result is never looked at
+        if self.pending is None or now < self.pending[0]:
+            return
+        snap = self.pending[2].result()
+        self.pending = None
+        self.lag = snap.lag
+        if snap.pose is not self.pose:
+            self.pose, self.residual, self.state = snap.pose, snap.residual, snap.state
+            self.updated = now
+            self.high_since = None
+            self.running = math.nan
 
     def frame_residual(self, ref: Array, obs: Array, both: Mask, swapped: Mask) -> float:
         """Median joint distance of one co-observation under the pose (the better labelling)."""
@@ -211,6 +269,7 @@ class Calibration:
             self._keep(keep)
             self.state = "moved"
             self.moves += 1
+            self.epoch += 1
             self.solved_at = -math.inf
 
     def _keep(self, keep: Mask) -> None:
@@ -233,6 +292,7 @@ class Calibration:
         self.pose, self.state, self.residual = other.pose, other.state, other.residual
         self.updated, self.solved_at, self.lag = other.updated, other.solved_at, other.lag
         self.added, self.last_added = other.added, other.last_added
+        self.epoch += 1
 
     # -- solving -------------------------------------------------------------------------
     def _rows(self, count: int) -> npt.NDArray[np.intp]:
@@ -353,6 +413,7 @@ class Calibration:
         if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
             raise ValueError("calibration rotation is not a proper rotation")
         self.pose = Pose(rot, tr)
+        self.epoch += 1
         res = data.get("residual")
         self.residual = float(res) if isinstance(res, (int, float)) else math.nan
         age = data.get("age")

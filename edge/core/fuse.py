@@ -31,7 +31,7 @@ import numpy.typing as npt
 
 from edge import config
 from edge.core import observe, smooth, topology
-from edge.core.calibrate import Calibration, median, mirror_index
+from edge.core.calibrate import Calibration, Runner, median, mirror_index
 from edge.core.fit import solve
 from edge.core.frame import Body, Frame, I, N, T
 from edge.core.observe import ALONG, Seen, Stream, Track
@@ -63,8 +63,9 @@ CANDIDATE_FED = 1.0  # s: a candidate given no frame for this long makes room to
 class Fusion:
     """The fused stream's state: streams, calibrations, tracks and the fused pipeline."""
 
-    def __init__(self, cfg: config.Config, topo: Topology | None = None) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: config.Config, topo: Topology | None = None,
+                 runner: Runner | None = None) -> None:
+        self.cfg, self.runner = cfg, runner  # (runner: where calibrations solve; None: at once)
         self.topo = topo or topology.get("kinect_v2")
         self.mirror = mirror_index(self.topo)
         self.geo = observe.Geometry(self.topo)
@@ -99,7 +100,7 @@ class Fusion:
             if not self.reference:
                 self.reference = sensor  # the first to appear (clean sorts by time, then name)
             calib = None if sensor == self.reference else Calibration(
-                self.topo, seed=sum(map(ord, sensor)))
+                self.topo, seed=sum(map(ord, sensor)), runner=self.runner)
             s = self.streams[sensor] = Stream(sensor, calib)
             if calib is not None and sensor in self.saved:
                 with contextlib.suppress(ValueError):  # a bad saved pose: calibrate again
@@ -117,6 +118,8 @@ class Fusion:
         if s.last_t is not None and abs(fr.t - s.last_t) >= 2.0:
             s.offset, s.bodies = None, {}
         s.last_t, s.last_seq, s.arrived = fr.t, fr.seq, arrival
+        if s.calib is not None:
+            s.calib.collect(arrival)  # a solve whose instant has come
         delay = arrival - fr.t
         if s.offset is None or delay < s.offset:
             s.offset = delay
@@ -250,8 +253,8 @@ class Fusion:
                     if not done:
                         continue
                     del s.candidates[min(done, key=lambda k: s.candidates[k].last_added)]
-                cand = s.candidates[key] = Calibration(
-                    self.topo, seed=sum(map(ord, s.name)), capacity=CANDIDATE_FRAMES)
+                cand = s.candidates[key] = Calibration(self.topo, sum(map(ord, s.name)),
+                                                       CANDIDATE_FRAMES, self.runner)
             xr, mr = refs[key[0]]
             xo, so, vo = bodies[key[1]]
             cand.add(xr, mr, xo, so == T, now, vo)
@@ -496,7 +499,7 @@ class Fusion:
             self.saved.pop(name, None)
             s = self.streams.get(name)
             if s is not None and s.calib is not None:
-                s.calib = Calibration(self.topo, seed=sum(map(ord, name)))
+                s.calib = Calibration(self.topo, seed=sum(map(ord, name)), runner=self.runner)
                 s.pending.clear()
                 for seen in s.bodies.values():
                     seen.xyz = None
