@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 from conftest import PASSWORD, BrokerProcess, PahoClient
 from hypothesis import given, settings
@@ -16,6 +17,7 @@ from test_daemon import OUT, RAW, Publisher, start_daemon, wait_for
 
 from edge.cli import cli
 from edge.core import frame, recording
+from edge.errors import RecordingError
 
 
 def _poses(records: list[recording.Record]) -> tuple[np.ndarray, np.ndarray]:
@@ -94,6 +96,26 @@ def test_record_is_whole_lines_when_interrupted(tmp_path: Path) -> None:
     except KeyboardInterrupt:
         pass
     assert [json.loads(x)["t"] for x in path.read_text().splitlines()] == [1.0] * 10
+
+
+def test_a_line_torn_by_a_crash_is_skipped_and_never_glued_to(tmp_path: Path) -> None:
+    """A killed writer's append can end mid-line (Linux cuts a write short at a page boundary
+    for a fatal signal): reading skips that torn end and says so, and the next appender starts
+    after the last whole line instead of gluing its first record to the fragment."""
+    path = tmp_path / "r.jsonl"
+    whole = [recording.Record(float(k), RAW, "x" * 5000) for k in range(3)]
+    torn = whole[0].to_json()[:2345]
+    path.write_text("".join(r.to_json() + "\n" for r in whole[:2]) + torn)
+    errors: list[str] = []
+    assert list(recording.read(path, errors=errors)) == whole[:2]
+    assert len(errors) == 1 and "cut off" in errors[0]
+    assert list(recording.read(path)) == whole[:2]  # (no error: a crash is no bad input)
+    with recording.appender(path) as w:
+        w.write(whole[2])
+    assert list(recording.read(path)) == whole  # appended after the last whole line
+    path.write_text(torn + "\n" + whole[0].to_json() + "\n")  # torn, then more: bad input
+    with pytest.raises(RecordingError, match=":1: not JSON"):
+        list(recording.read(path))
 
 
 def test_shift_moves_seq_and_t() -> None:

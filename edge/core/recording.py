@@ -75,7 +75,9 @@ def parse_line(line: str, where: str) -> Record:
 
 def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Iterator[Record]:
     """Yield the records of a file in order. With ``errors`` given, bad lines are noted there
-    and skipped (a truncated last line, say); without it the first bad line raises."""
+    and skipped; without it the first bad line raises. A last line that has no newline and is
+    not a record is a write cut off by a crash (a killed process's append can end mid-line):
+    it is skipped (and noted in ``errors``), as it was never a whole record."""
     name = str(path)
     try:
         fh = open(path, encoding="utf-8")  # noqa: SIM115 - closed by the with below
@@ -88,6 +90,10 @@ def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Itera
             try:
                 yield parse_line(line, f"{name}:{lineno}")
             except RecordingError as exc:
+                if not line.endswith("\n"):  # (only the file's last line can lack one)
+                    if errors is not None:
+                        errors.append(f"{exc}: a write cut off, skipped")
+                    return
                 if errors is None:
                     raise
                 errors.append(str(exc))
@@ -131,6 +137,20 @@ def atomic_writer(path: str | os.PathLike[str]) -> Iterator[Writer]:
         raise
 
 
+def _whole(path: str | os.PathLike[str], size: int) -> int:
+    """The length of the file up to the end of its last whole line (``size``: its length)."""
+    with open(path, "rb") as fh:
+        end = size
+        while end > 0:
+            start = max(end - 65536, 0)
+            fh.seek(start)
+            cut = fh.read(end - start).rfind(b"\n")
+            if cut >= 0:
+                return start + cut + 1
+            end = start
+    return 0
+
+
 class _Lines:
     """An append-only text file written a whole line at a time, straight to the fd. A write
     that fails (a full disk) is cut back to the last whole line and raised as RecordingError,
@@ -139,7 +159,9 @@ class _Lines:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.name = str(path)
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        self.good = os.fstat(self.fd).st_size
+        self.good = _whole(path, os.fstat(self.fd).st_size)
+        if self.good < os.fstat(self.fd).st_size:  # a line torn by a crash: appends start
+            os.ftruncate(self.fd, self.good)  # after the last whole one, not glued to it
 
     def write(self, text: str) -> int:
         data = memoryview(text.encode())
