@@ -266,10 +266,15 @@ def test_kinect_publisher_thins_to_rate(secure: Secured,
     assert stats.thinned > 0 and len(ts) == stats.sent
     # an absolute schedule: 10 a second on the sensor clock, a late frame (polling can miss
     # one) does not shift the ones after it. The replay runs on the wall clock, so on a loaded
-    # machine a poll may come a frame late (0.106 s median seen in one CI run): the bounds
-    # still tell 10 Hz from no thinning (0.033), every other frame (0.067) or a schedule that
+    # machine a poll may come a frame or more late (0.106 s median seen in one CI run; in
+    # another 0.167 s, then the next frame on schedule 0.033 s after it): the bounds still tell
+    # 10 Hz from no thinning (0.033 every time), every other frame (0.067) or a schedule that
     # slips a frame at every step (0.133)
-    assert np.diff(ts).min() > 0.05 and np.median(np.diff(ts)) == pytest.approx(0.1, abs=0.015)
+    d = np.diff(ts)
+    short = np.flatnonzero(d < 0.05)  # each only where the frame before it came late
+    assert len(short) <= max(2, len(d) // 10), d
+    assert all(k > 0 and d[k - 1] + d[k] == pytest.approx(0.2, abs=0.015) for k in short), d
+    assert np.median(d) == pytest.approx(0.1, abs=0.015)
     assert (ts[-1] - ts[0]) / (len(ts) - 1) == pytest.approx(0.1, rel=0.1)
 
 
