@@ -394,7 +394,9 @@ def test_breaches_are_counted_on_edge_broker(secure: Secured) -> None:
     assert doc["accounts"] is True and doc["anonymous"] is True
     if secure.broker.backend == "amqtt":
         assert doc["breaches"].get("publish_denied", 0) > 0  # from the tests before
-        assert int(admin.wait_for("$SYS/broker/clients/connected", 5.0)) >= 1
+        # (the retained count may be from before this client connected; the next follows
+        # within a second of the change)
+        admin.wait_for("$SYS/broker/clients/connected", 5.0, lambda p: int(p) >= 1)
     assert secure.client().subscribe("edge/broker") in ([0x80], [0])  # anonymous: not readable
     if secure.broker.backend == "amqtt":
         assert secure.client().subscribe("edge/broker") == [0x80]
