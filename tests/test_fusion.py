@@ -395,8 +395,12 @@ def test_state_survives_a_restart_and_reset_forgets(tmp_path: Path) -> None:
     calib = again.fusion.streams["b"].calib
     assert calib is not None and calib.state == "restored" and calib.usable
     assert pose_error(again.fusion, "b", B_POSE)[0] < 2.0
+    assert any(seen.centre is not None for seen in again.fusion.streams["b"].bodies.values())
     data = again.control({"action": "reset", "sensor": "b"}, 101.0)
     assert data["reset"] == ["b"] and data["sensors"]["b"]["state"] == "searching"
+    # nothing of b stays placed in the reference space by the forgotten pose
+    assert all(seen.xyz is None and seen.centre is None
+               for seen in again.fusion.streams["b"].bodies.values())
     assert "rotation" not in json.loads(path.read_text())["sensors"]["b"]
 
 

@@ -501,8 +501,8 @@ class Fusion:
             if s is not None and s.calib is not None:
                 s.calib = Calibration(self.topo, seed=sum(map(ord, name)), runner=self.runner)
                 s.pending.clear()
-                for seen in s.bodies.values():
-                    seen.xyz = None
+                for seen in s.bodies.values():  # placed by the forgotten pose: not any more
+                    seen.xyz = seen.centre = None
             done.append(name)
         return sorted(set(done) - {self.reference})
 
