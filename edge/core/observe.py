@@ -198,11 +198,10 @@ def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float
     if to_ref is not None:
         xyz = to_ref(raw)
         v = np.zeros_like(raw)
-        moved = [k for k, o in enumerate(olds) if o is not None and o.xyz is not None
-                 and o.v is not None and (t - o.t) > 1e-3]
-        if moved:  # the velocity, followed from the joints tracked in both frames
-            prev = [o for o in olds if o is not None and o.xyz is not None and o.v is not None
-                    and (t - o.t) > 1e-3]
+        had = [(k, o) for k, o in enumerate(olds) if o is not None and o.xyz is not None
+               and o.v is not None and (t - o.t) > 1e-3]
+        if had:  # the velocity, followed from the joints tracked in both frames
+            moved, prev = [k for k, _o in had], [o for _k, o in had]
             dt = t - np.array([o.t for o in prev])
             ox, ov = np.array([o.xyz for o in prev]), np.array([o.v for o in prev])
             both = (st[moved] == T) & (np.array([o.state for o in prev]) == T)

@@ -159,9 +159,10 @@ class _Lines:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.name = str(path)
         self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        self.good = _whole(path, os.fstat(self.fd).st_size)
-        if self.good < os.fstat(self.fd).st_size:  # a line torn by a crash: appends start
-            os.ftruncate(self.fd, self.good)  # after the last whole one, not glued to it
+        size = os.fstat(self.fd).st_size
+        self.good = _whole(path, size)
+        if self.good < size:  # a line torn by a crash: appends start after the last whole
+            os.ftruncate(self.fd, self.good)  # one, not glued to it
 
     def write(self, text: str) -> int:
         data = memoryview(text.encode())
