@@ -30,7 +30,7 @@ from test_viewer import info as viewer_info
 import edge
 from edge import config, fusion, importers
 from edge.cli import cli
-from edge.core import clean, frame, fuse, observe, topology
+from edge.core import calibrate, clean, frame, fuse, observe, topology
 from edge.core.calibrate import Pose, angle_deg, kabsch, mirror_index
 from edge.core.frame import Body, F, Frame, T
 from edge.core.recording import Record
@@ -349,6 +349,9 @@ def test_six_people_in_view_of_both_sensors_calibrate() -> None:
         if usable is None and calib is not None and calib.usable:
             usable = k / 30
     assert usable is not None and usable < 4.0, usable
+    # the first candidate that fits is taken up on the spot (the frame it has enough in), not
+    # APPLY_AFTER later, while every other candidate fed meanwhile would solve too
+    assert usable < 2.0 + calibrate.APPLY_AFTER, usable
     calib = fu.streams["b"].calib
     assert calib is not None and calib.pose is not None
     assert angle_deg(calib.pose.rotation.T @ B_POSE.rotation) < 1.0

@@ -139,9 +139,10 @@ class Calibration:
     """
 
     def __init__(self, topo: Topology, seed: int = 0, capacity: int = MAX_FRAMES,
-                 runner: Runner | None = None) -> None:
+                 runner: Runner | None = None, apply_after: float = APPLY_AFTER) -> None:
         J = topo.n_joints
         self.runner = runner or at_once
+        self.apply_after = apply_after  # 0: a solve is taken up as soon as it is done
         # a solve under way: (taken up from this instant, the epoch it began in, its result)
         self.pending: tuple[float, int, Future[Calibration]] | None = None
         self.epoch = 0  # counts what makes a solve under way stale (a move, a new pose)
@@ -218,7 +219,10 @@ class Calibration:
         snap.pending = None
         self.solved_at = now
         self.solves += 1
-        self.pending = (now + APPLY_AFTER, self.epoch, self.runner(partial(_solved, snap, now)))
+        self.pending = (now + self.apply_after, self.epoch,
+                        self.runner(partial(_solved, snap, now)))
+        if self.apply_after <= 0.0:
+            self.collect(now)
 
     def collect(self, now: float) -> None:
         """Take up the solve under way once its instant has come (waiting for it if it has not

@@ -253,8 +253,8 @@ class Fusion:
                     if not done:
                         continue
                     del s.candidates[min(done, key=lambda k: s.candidates[k].last_added)]
-                cand = s.candidates[key] = Calibration(self.topo, sum(map(ord, s.name)),
-                                                       CANDIDATE_FRAMES, self.runner)
+                cand = s.candidates[key] = Calibration(  # taken up at once: the first to fit
+                    self.topo, sum(map(ord, s.name)), CANDIDATE_FRAMES, apply_after=0.0)  # wins
             xr, mr = refs[key[0]]
             xo, so, vo = bodies[key[1]]
             cand.add(xr, mr, xo, so == T, now, vo)
