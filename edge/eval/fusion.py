@@ -194,14 +194,17 @@ def run(data: Path | None, cfg: config.Config, quick: bool = False,
     on the shared mocap; the Markdown section."""
     from edge.eval import multi as scenes
 
-    rows = []
-    for setting in scenes.settings(quick):
-        scene = scenes.make(setting)
-        if log is not None:
-            log(f"  multi-sensor: {setting.name} ({len(scene.records)} raw frames)")
-        rows.append((setting.name, standard_calibration(scene, cfg),
-                     standard_accuracy(scene, cfg)))
-    text = render_standard(rows)
+    text = ""
+    for mirror in (True, False) if not quick else (True,):
+        rows = []
+        for setting in scenes.settings(quick, mirror=mirror):
+            scene = scenes.make(setting)
+            if log is not None:
+                log(f"  multi-sensor: {setting.name}{'' if mirror else ', no mirroring'} "
+                    f"({len(scene.records)} raw frames)")
+            rows.append((setting.name, standard_calibration(scene, cfg),
+                         standard_accuracy(scene, cfg)))
+        text += render_standard(rows, mirror) + ("\n" if mirror and not quick else "")
     results = []
     for spec in default_specs(data, quick):
         sc = build(spec)
@@ -212,9 +215,11 @@ def run(data: Path | None, cfg: config.Config, quick: bool = False,
 
 
 def render_standard(rows: list[tuple[str, dict[str, dict[str, float]],
-                                     dict[str, dict[str, float]]]]) -> str:
+                                     dict[str, dict[str, float]]]], mirror: bool = True) -> str:
     """One line per standard scene: calibration, fused error beside each sensor alone."""
-    lines = ["### Several sensors: the standard scenes (edge.eval.multi; docs/fusion.md)", "",
+    title = ("### Several sensors: the standard scenes (edge.eval.multi; docs/fusion.md)"
+             if mirror else "### The same scenes, no sensor mirroring a body seen from behind")
+    lines = [title, "",
              "Errors at display time, person 0, mm; each sensor alone against the truth in its "
              "own space; hidden: the joints a did not track; calibration of each other sensor "
              "10 s after its first frame (°, mm of its position) and the time until it stays "

@@ -457,13 +457,14 @@ def person_track(records: list[Record], truth: single.Truth, topic: str | None =
 
 
 # -- the standard scenes --------------------------------------------------------------------------
-def _model(**kw: Any) -> family.Model:
-    return dataclasses.replace(family.TYPICAL, mirror_behind=True, **kw)
-
-
-def settings(quick: bool = False, take: family.Take | None = None) -> list[MultiSetting]:
+def settings(quick: bool = False, take: family.Take | None = None,
+             mirror: bool = True) -> list[MultiSetting]:
     """The standard multi-sensor scenes (``quick``: shorter). Every sensor has its own clock
-    (offsets of seconds to hours, ±20–100 ppm) and latency (10–25 ms)."""
+    (offsets of seconds to hours, ±20–100 ppm) and latency (10–25 ms); ``mirror`` False: no
+    sensor mirrors a body that turns its back (a sensor better than a Kinect)."""
+    def _model(**kw: Any) -> family.Model:
+        return dataclasses.replace(family.TYPICAL, mirror_behind=mirror, **kw)
+
     take = take or family.Take(family.EXCERPT, 0.0, None)
     other = dataclasses.replace(take, start=2.0)
     L = 14.0 if quick else 40.0
