@@ -147,6 +147,40 @@ def test_per_body_measures_of_a_frame_are_each_body_s_own() -> None:
     assert np.all(var[0][tracked] > 1e-5) and np.all(var[1] == 1e-5)
 
 
+def test_labels_are_judged_by_the_joints_with_a_side_and_the_body_s_shape() -> None:
+    """Whether a sensor labels left and right the other way round from the fused track is
+    told by the joints that have a side, after the spine's offset from the track is taken
+    out. A body seen side-on (spine and near side tracked) 20 cm off the track towards its
+    far side — a glitch, a fast move, a calibration off by centimetres — has its near side
+    where the track's far side is; the spine says it is the whole body that is off, so it is
+    not taken as mirrored. A mirrored body is, shifted or not."""
+    topo = topology.get()
+    ix = topo.index
+    fu = fuse.Fusion(CFG)
+    _t, xyz, _st = clip(2.0)
+    across = xyz[0][ix["ShoulderLeft"]] - xyz[0][ix["ShoulderRight"]]
+    u = across / np.linalg.norm(across)  # right → left
+    track = xyz[0].copy()
+    for j, name in enumerate(topo.joints):  # each side 10 cm from the middle of its pair
+        if "Left" in name:
+            mid = (track[j] + track[MIRROR[j]]) / 2.0
+            track[j], track[MIRROR[j]] = mid + 0.1 * u, mid - 0.1 * u
+    right = np.array(["Right" in n for n in topo.joints])
+    tracked = np.full(topo.n_joints, T, dtype=np.int8)
+    side_on = np.where(right, 1, tracked).astype(np.int8)  # the right (far) side inferred
+
+    def swapped(x: np.ndarray, s: np.ndarray, was: bool = False) -> bool:
+        return fu._swapped(observe.Seen(x, s, 0.0, xyz=x), track, was)
+
+    off = track - 0.2 * u  # 20 cm towards its right: its left side where the track's right is
+    assert not swapped(off, side_on)
+    assert not swapped(off, side_on, was=True)
+    assert not swapped(off, tracked)
+    assert swapped(track[MIRROR], side_on[MIRROR])  # mirrored: the left side labelled right
+    assert swapped(off[MIRROR], side_on[MIRROR])
+    assert swapped(off[MIRROR], tracked)
+
+
 def test_kabsch_recovers_a_rigid_motion_and_never_a_reflection() -> None:
     rng = np.random.default_rng(1)
     p = rng.normal(size=(30, 3))

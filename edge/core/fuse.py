@@ -68,6 +68,7 @@ class Fusion:
         self.cfg, self.runner = cfg, runner  # (runner: where calibrations solve; None: at once)
         self.topo = topo or topology.get("kinect_v2")
         self.mirror = mirror_index(self.topo)
+        self.lateral = self.mirror != np.arange(self.topo.n_joints)  # joints with a side
         self.geo = observe.Geometry(self.topo)
         self.streams: dict[str, Stream] = {}
         self.reference = cfg.fusion.reference or (cfg.fusion.sensors[0] if cfg.fusion.sensors
@@ -264,10 +265,6 @@ class Fusion:
                 return
 
     # -- association ---------------------------------------------------------------------
-    @staticmethod
-    def _suspect(s: Stream) -> bool:
-        return s.calib is not None and s.calib.suspect
-
     def _usable(self, s: Stream) -> bool:
         return s.calib is None or s.calib.usable
 
@@ -331,18 +328,20 @@ class Fusion:
 
     def _swapped(self, seen: Seen, last: Array, was: bool) -> bool:
         """Whether this sensor labels the body's left and right the other way round from the
-        fused track (a body seen from behind), with a margin against flapping."""
+        fused track (a body seen from behind), with a margin against flapping; judged on the
+        joints with a side only (side-on, the spine's would outvote the near side's), the
+        spine's offset from the track taken out (a body that moved or glitched as a whole)."""
         assert seen.xyz is not None
-        ok = seen.state == T
-        okm = seen.state[self.mirror] == T
+        ok = (seen.state == T) & self.lateral
+        okm = (seen.state[self.mirror] == T) & self.lateral
         if np.count_nonzero(ok) < 4 or np.count_nonzero(okm) < 4:
             return was
-        off = np.array([seen.xyz, seen.xyz[self.mirror]]) - last  # as labelled, and swapped
+        mid = (seen.state == T) & ~self.lateral  # the spine: the body's offset from the track
+        shift = (seen.xyz[mid] - last[mid]).mean(axis=0) if np.count_nonzero(mid) else 0.0
+        off = np.array([seen.xyz, seen.xyz[self.mirror]]) - last - shift  # as labelled, swapped
         dist = np.sqrt(smooth.dot(off, off))
         d, dm = median(dist[0][ok]), median(dist[1][okm])
-        if was:
-            return not d < dm - SWAP_MARGIN
-        return dm < d - SWAP_MARGIN
+        return not d < dm - SWAP_MARGIN if was else dm < d - SWAP_MARGIN
 
     def _others_centre(self, tr: Track, skip: str) -> Array | None:
         cs = [b.centre for n, bid in tr.links.items() if n != skip
@@ -361,7 +360,7 @@ class Fusion:
                     for n, bid in sorted(tr.links.items())
                     for seen in [self.streams[n].bodies.get(bid)]
                     if seen is not None and seen.xyz is not None and t - seen.t <= STALE
-                    and not self._suspect(self.streams[n])]
+                    and not getattr(self.streams[n].calib, "suspect", False)]
             if mine:
                 tids.append(tid)
                 parts.append(mine)
