@@ -310,6 +310,34 @@ def test_clean_fuses_deterministically_at_60_hz_and_beats_one_sensor() -> None:
     assert not fused_track(single)  # one sensor: no fused stream, its own as before
 
 
+def test_clean_says_why_the_fused_stream_is_missing_or_has_a_sensor_missing(
+        tmp_path: Path) -> None:
+    """A reference that never appears, or a sensor never seen with the reference at the same
+    time, leaves the fused stream empty or without that sensor: edge clean says so, naming
+    the sensors, instead of writing less than the user expects without a word."""
+    t, xyz, st = clip(12.0)
+    recs = (stream("a", t, xyz, st, seed=8)
+            + stream("b", t, xyz, st, pose=B_POSE, clock=99.0, seed=9))
+    stats = clean.Stats()
+    wrong = config.from_dict({"fusion": {"reference": "zz"}})
+    out = list(clean.run(recs, wrong, stats))
+    assert not fused_track(out)
+    assert any("'zz' never appeared" in e and "a, b" in e for e in stats.errors), stats.errors
+    apart = [r for r in recs if (r.t < 4.0) == r.topic.endswith("/b")]  # b first, then a alone
+    stats = clean.Stats()
+    out = list(clean.run(apart, CFG, stats))
+    assert any("'b' was never calibrated against 'a'" in e for e in stats.errors), stats.errors
+    stats = clean.Stats()
+    list(clean.run(recs, CFG, stats))
+    assert not [e for e in stats.errors if e.startswith("fusion:")]  # calibrated: no note
+    src, toml = tmp_path / "two.jsonl", tmp_path / "edge.toml"
+    src.write_text("".join(r.to_json() + "\n" for r in recs))
+    toml.write_text('[fusion]\nreference = "zz"\n')
+    result = CliRunner().invoke(cli, ["--config", str(toml), "clean", str(src),
+                                      str(tmp_path / "out.jsonl")])
+    assert result.exit_code == 0 and "warning: fusion: the reference sensor 'zz'" in result.output
+
+
 def test_a_joint_hidden_from_one_sensor_follows_the_other() -> None:
     t, xyz, st = clip(20.0)
     hidden = st.copy()

@@ -127,3 +127,22 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
                 sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, rec.t)
     end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
     yield from emit_until(end, inclusive=True)
+    if fusion is not None:
+        stats.errors += fusion_notes(fusion)
+
+
+def fusion_notes(fusion: fuse.Fusion) -> list[str]:
+    """Why the fused stream has less in it than the recording's sensors could give: the
+    reference sensor never seen, or a sensor never calibrated against it (no person in both
+    views), in words for the user."""
+    seen = sorted(fusion.streams)
+    if len(seen) < 2:
+        return []
+    if fusion.reference not in fusion.streams:
+        return [f"fusion: the reference sensor {fusion.reference!r} never appeared (sensors "
+                f"seen: {', '.join(seen)}), so there is no fused stream; set [fusion] "
+                "reference to one of them, or leave it empty"]
+    return [f"fusion: sensor {name!r} was never calibrated against {fusion.reference!r} (no "
+            "person seen by both long enough), so the fused stream has nothing of it"
+            for name, st in sorted(fusion.streams.items())
+            if st.calib is not None and st.calib.pose is None]
