@@ -61,6 +61,7 @@ class Fused:
         self.saved_at = now
         self.dirty = False
         self.last_states: dict[str, Any] = {}
+        self.warned = False  # the missing reference told
         if path is not None and path.exists():
             try:
                 data = json.loads(path.read_text())
@@ -81,7 +82,13 @@ class Fused:
         self.fusion.configure(cfg)
 
     def push(self, sensor: str, fr: frame.Frame, now: float) -> None:
-        self.fusion.push(sensor, fr, now)
+        fu = self.fusion
+        fu.push(sensor, fr, now)
+        if not self.warned and len(fu.streams) >= 2 and fu.reference not in fu.streams:
+            self.warned = True  # (once: a configured reference may come later)
+            log.warning("fusion: the reference sensor %r has not appeared (sensors seen: %s): "
+                        "no fused stream until it does; set [fusion] reference to one of them, "
+                        "or leave it empty", fu.reference, ", ".join(sorted(fu.streams)))
 
     def tick(self, now: float) -> frame.Frame | None:
         return self.fusion.tick(now)

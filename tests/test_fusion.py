@@ -338,6 +338,20 @@ def test_clean_says_why_the_fused_stream_is_missing_or_has_a_sensor_missing(
     assert result.exit_code == 0 and "warning: fusion: the reference sensor 'zz'" in result.output
 
 
+def test_the_daemon_warns_once_of_a_reference_that_has_not_appeared(
+        caplog: pytest.LogCaptureFixture) -> None:
+    t, xyz, st = clip(3.0)
+    recs = sorted(stream("a", t, xyz, st, seed=8) + stream("b", t, xyz, st, pose=B_POSE,
+                                                           seed=9), key=lambda r: r.t)
+    fused = fusion.Fused(config.from_dict({"fusion": {"reference": "zz"}}), 0.0)
+    with caplog.at_level("WARNING", logger="edge.fusion"):
+        for rec in recs:
+            fused.push(rec.topic.rsplit("/", 1)[1], frame.parse(rec.payload), rec.t)
+    said = [r.getMessage() for r in caplog.records if "'zz' has not appeared" in r.getMessage()]
+    assert len(said) == 1 and "a, b" in said[0], said
+    assert fused.tick(recs[-1].t) is None  # no fused stream meanwhile
+
+
 def test_a_joint_hidden_from_one_sensor_follows_the_other() -> None:
     t, xyz, st = clip(20.0)
     hidden = st.copy()
