@@ -84,7 +84,7 @@ class Fused:
     def push(self, sensor: str, fr: frame.Frame, now: float) -> None:
         fu = self.fusion
         fu.push(sensor, fr, now)
-        if not self.warned and len(fu.streams) >= 2 and fu.reference not in fu.streams:
+        if not self.warned and len(fu.streams) >= 2 and not fu.active:  # no reference yet
             self.warned = True  # (once: a configured reference may come later)
             log.warning("fusion: the reference sensor %r has not appeared (sensors seen: %s): "
                         "no fused stream until it does; set [fusion] reference to one of them, "

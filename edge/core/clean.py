@@ -138,7 +138,7 @@ def fusion_notes(fusion: fuse.Fusion) -> list[str]:
     seen = sorted(fusion.streams)
     if len(seen) < 2:
         return []
-    if fusion.reference not in fusion.streams:
+    if not fusion.active:  # (two or more sensors seen, but not the reference)
         return [f"fusion: the reference sensor {fusion.reference!r} never appeared (sensors "
                 f"seen: {', '.join(seen)}), so there is no fused stream; set [fusion] "
                 "reference to one of them, or leave it empty"]

@@ -332,11 +332,11 @@ class Fusion:
         joints with a side only (side-on, the spine's would outvote the near side's), the
         spine's offset from the track taken out (a body that moved or glitched as a whole)."""
         assert seen.xyz is not None
-        ok = (seen.state == T) & self.lateral
-        okm = (seen.state[self.mirror] == T) & self.lateral
+        tracked = seen.state == T
+        ok, okm = tracked & self.lateral, tracked[self.mirror] & self.lateral
         if np.count_nonzero(ok) < 4 or np.count_nonzero(okm) < 4:
             return was
-        mid = (seen.state == T) & ~self.lateral  # the spine: the body's offset from the track
+        mid = tracked & ~self.lateral  # the spine: the body's offset from the track
         shift = (seen.xyz[mid] - last[mid]).mean(axis=0) if np.count_nonzero(mid) else 0.0
         off = np.array([seen.xyz, seen.xyz[self.mirror]]) - last - shift  # as labelled, swapped
         dist = np.sqrt(smooth.dot(off, off))
@@ -360,7 +360,7 @@ class Fusion:
                     for n, bid in sorted(tr.links.items())
                     for seen in [self.streams[n].bodies.get(bid)]
                     if seen is not None and seen.xyz is not None and t - seen.t <= STALE
-                    and not getattr(self.streams[n].calib, "suspect", False)]
+                    and not self.streams[n].suspect]
             if mine:
                 tids.append(tid)
                 parts.append(mine)

@@ -66,6 +66,11 @@ class Stream:
     # pairing of body ids (reference's, this sensor's); the first that fits is the pose
     candidates: dict[tuple[str, str], Calibration] = field(default_factory=dict)
 
+    @property
+    def suspect(self) -> bool:
+        """Its newest frames stopped fitting its calibration (it may have been moved)."""
+        return self.calib is not None and self.calib.suspect
+
 
 @dataclass
 class Track:
