@@ -310,6 +310,20 @@ def test_clean_fuses_deterministically_at_60_hz_and_beats_one_sensor() -> None:
     assert not fused_track(single)  # one sensor: no fused stream, its own as before
 
 
+def test_the_fused_stream_ticks_when_the_reference_s_stream_does() -> None:
+    """As in the daemon, whose streams all tick on one clock: what a tick shows depends on how
+    long before it the newest frame came, so a fused stream on a grid of its own would differ
+    from the reference's by the grids' phase alone. b's first frame (which starts the fused
+    stream) comes 7 ms into a's tick period."""
+    t, xyz, st = clip(6.0)
+    recs = (stream("a", t, xyz, st, seed=1)
+            + stream("b", t + 0.007, xyz, st, pose=B_POSE, clock=50.0, seed=2))
+    out = list(clean.run(recs, CFG))
+    fused = [r.t for r in out if r.topic == "skeleton/corrected/fused"]
+    ref = {r.t for r in out if r.topic == "skeleton/corrected/a"}
+    assert len(fused) > 50 * 5 and set(fused) <= ref
+
+
 def test_clean_says_why_the_fused_stream_is_missing_or_has_a_sensor_missing(
         tmp_path: Path) -> None:
     """A reference that never appears, or a sensor never seen with the reference at the same

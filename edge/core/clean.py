@@ -6,8 +6,11 @@ first arrival), exactly as the daemon ticks on its monotonic clock. A tick at ti
 every frame that arrived at or before τ.
 
 With ``[fusion]`` on and two or more sensors, every accepted raw frame of a fused sensor also
-goes to one ``fuse.Fusion``, whose stream ``<corrected_prefix>/<fusion.name>`` ticks on its own
-grid (anchored at its first frame) exactly as the daemon's does.
+goes to one ``fuse.Fusion``, whose stream ``<corrected_prefix>/<fusion.name>`` ticks on the
+reference sensor's grid from its first frame on, at the same instants as the reference's own
+stream, as every stream of the daemon ticks on its one clock. (What a 60 Hz tick shows depends on
+how long before it the newest frame came: on a grid of its own, the fused stream and the
+reference's differed by up to a tenth in error at display time by that alone.)
 """
 
 from __future__ import annotations
@@ -124,7 +127,13 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
             fusion.push(name, fr, rec.t)
             fname = cfg.fusion.name
             if fusion.active and fname not in sensors:
-                sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, rec.t)
+                ref = sensors.get(fusion.reference)
+                if ref is None:
+                    sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, rec.t)
+                else:  # on the reference's grid, from its next tick on
+                    sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, ref.anchor,
+                                            max(ref.k, math.ceil((rec.t - ref.anchor) * rate
+                                                                 - 1e-9)))
     end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
     yield from emit_until(end, inclusive=True)
     if fusion is not None:
