@@ -498,7 +498,12 @@ class Daemon:
         if self.connected:
             info = self.client.publish(STATUS_TOPIC, OFFLINE, qos=1, retain=True)
             deadline = time.monotonic() + 1.0
-            while not info.is_published() and time.monotonic() < deadline:
+            while time.monotonic() < deadline:
+                try:
+                    if info.is_published():
+                        break
+                except RuntimeError:  # the broker went first (stopped with us): the will
+                    break  # says offline instead, and the daemon still stops cleanly
                 mqtt.loop(self.client, 0.05)
             self.client.disconnect()
             mqtt.loop(self.client, 0.1)

@@ -333,3 +333,32 @@ def test_tuning_the_smoothing_changes_jitter_and_survives_a_restart(
         assert info["pipeline"]["blend"] == 0.1
     finally:
         d.stop()
+
+
+def test_the_daemon_stops_cleanly_when_the_broker_went_first(
+        broker: BrokerProcess, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Stopped together with its broker (``edge run --separate``), the daemon's last "offline"
+    status may find the connection gone; paho then raises from ``is_published``. The fault is
+    injected there; the daemon must still stop with exit code 0 (its will says offline)."""
+    import paho.mqtt.client as paho
+
+    from edge import accounts, config, daemon
+
+    cfg = accounts.daemon_config(config.with_overrides(
+        config.Config(), {"mqtt.host": broker.host, "mqtt.port": str(broker.port)}))
+    d = daemon.Daemon(cfg)
+    got: list[int] = []
+    runner = threading.Thread(target=lambda: got.append(d.run()), daemon=True)
+    runner.start()
+    deadline = time.monotonic() + 10.0
+    while not d.connected and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert d.connected
+
+    def lost(self: paho.MQTTMessageInfo) -> bool:
+        raise RuntimeError("Message publish failed: The connection was lost.")
+
+    monkeypatch.setattr(paho.MQTTMessageInfo, "is_published", lost)
+    d.stop()
+    runner.join(10.0)
+    assert got == [0]
