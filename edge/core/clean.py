@@ -50,6 +50,10 @@ class Sensor:
     def at(self, k: int, rate: float) -> float:
         return self.anchor + k / rate
 
+    def first_at(self, t: float, rate: float) -> int:
+        """The first tick of the grid at or after ``t``."""
+        return math.ceil((t - self.anchor) * rate - 1e-9)
+
 
 @dataclass
 class Stats:
@@ -88,7 +92,7 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
                     break
                 out = s.pipe.tick(tau)
                 if out is None:  # idle: jump the grid to the next arrival
-                    s.k = max(s.k + 1, math.ceil((limit - s.anchor) * rate - 1e-9))
+                    s.k = max(s.k + 1, s.first_at(limit, rate))
                     break
                 s.k += 1
                 stats.frames_out += 1
@@ -127,13 +131,10 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
             fusion.push(name, fr, rec.t)
             fname = cfg.fusion.name
             if fusion.active and fname not in sensors:
-                ref = sensors.get(fusion.reference)
-                if ref is None:
-                    sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, rec.t)
-                else:  # on the reference's grid, from its next tick on
-                    sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, ref.anchor,
-                                            max(ref.k, math.ceil((rec.t - ref.anchor) * rate
-                                                                 - 1e-9)))
+                ref = sensors[fusion.reference]  # (active: the reference has been pushed)
+                # on the reference's grid, from its next tick on
+                sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, ref.anchor,
+                                        max(ref.k, ref.first_at(rec.t, rate)))
     end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
     yield from emit_until(end, inclusive=True)
     if fusion is not None:
