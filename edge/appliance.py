@@ -19,7 +19,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +28,7 @@ from typing import Any
 
 from edge import accounts, broker, config, daemon, service, users
 from edge.broker.common import Running
+from edge.core.clock import Clock
 from edge.retry import Backoff
 
 log = logging.getLogger("edge.run")
@@ -117,8 +117,9 @@ def _done(task: asyncio.Task[Any]) -> None:
 
 class LocalDaemon:
     """``Daemon`` driven by the broker's loop: ``tap`` hands it the messages it subscribes to,
-    a timer runs its ticks on the same monotonic grid as ``Daemon.run`` (skipping missed ticks,
-    never bursting), and its status goes out every ``daemon.status_interval``."""
+    a timer runs its ticks on the same output clock as ``Daemon.run`` (``edge.core.clock``:
+    missed ticks skipped, never a burst, the phase following a steady sensor's), and its
+    status goes out every ``daemon.status_interval``."""
 
     def __init__(self, cfg: config.Config, path: Path | None, running: Running) -> None:
         self.d = daemon.Daemon(cfg, path)
@@ -146,25 +147,19 @@ class LocalDaemon:
 
     def _schedule(self, now: float) -> None:
         d = self.d
-        if d._grid is None:
-            d._grid = (now, 1)
-        start, k = d._grid
-        self.timer = self.loop.call_later(max(0.0, start + k / d.cfg.pipeline.rate - now),
-                                          self._tick)
+        if d.clock is None:
+            d.clock = Clock(d.cfg.pipeline.rate, now, d.cfg.daemon.lock_phase)
+        self.timer = self.loop.call_later(max(0.0, d.clock.due - now), self._tick)
 
     def _tick(self) -> None:
         d = self.d
         now = time.monotonic()
-        rate = d.cfg.pipeline.rate
-        if d._grid is not None:
-            start, k = d._grid
-            if now >= start + k / rate:
-                try:
-                    d.tick(now)
-                except Exception:
-                    log.exception("the correction daemon failed on a tick")
-                behind = math.floor((now - start) * rate) + 1  # skip missed ticks, never burst
-                d._grid = (start, max(k + 1, behind))
+        if d.clock is not None and now >= d.clock.due:
+            try:
+                d.tick(now)
+            except Exception:
+                log.exception("the correction daemon failed on a tick")
+            d.clock.ticked(now)  # the next tick: missed ones skipped, never a burst
         if now >= self.status_due:
             d._update_rates(max(now - self.rates_at, 1e-3))
             self.rates_at = now

@@ -86,6 +86,9 @@ class Daemon:
     status_interval: float = _f(1.0, "seconds between retained edge/status updates", 0.1, 3600.0)
     max_sensors: int = _f(16, "most sensors served at once; more are dropped and counted", 1, 1024)
     log_every: float = _f(10.0, "at most one log line per drop reason per this many s", 0.0, 3600.0)
+    lock_phase: bool = _f(True, "the output ticks follow the phase of a steady sensor's frames, "
+                          "so each goes out just after it arrives, not up to a tick later "
+                          "(moving a tick by at most 1 % of a period); false: a fixed grid")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ import paho.mqtt.client as paho
 
 from edge import FORMAT, __version__, accounts, config, fusion, mqtt, service, users
 from edge.core import frame, rig, rigframe, sanity, topology
+from edge.core.clock import Clock
 from edge.core.pipeline import SensorPipeline
 from edge.errors import ConfigError, FrameError
 
@@ -99,7 +100,7 @@ class Daemon:
         self.client.on_subscribe = self._on_subscribe
         self.client.on_message = self._on_message
         self.backoff = mqtt.Backoff()
-        self._grid: tuple[float, int] | None = None
+        self.clock: Clock | None = None  # the output ticks (edge.core.clock)
         self.broker: dict[str, Any] = {}  # the newest edge/broker document
         self.fused = (fusion.Fused(cfg, self.started, fusion.state_path())
                       if cfg.fusion.enabled else None)
@@ -190,6 +191,8 @@ class Daemon:
             return
         sensor.frames_in += 1
         sensor.last_arrival = now
+        if self.clock is not None:  # the output ticks follow a steady sensor's phase
+            self.clock.arrived(now, name)
         if self.fused is not None and self.fused.fusion.wants(name):
             try:
                 self.fused.push(name, fr, now)
@@ -273,7 +276,7 @@ class Daemon:
         if self.fused is not None:
             self.fused.configure(cfg)
         if rate_changed:
-            self._grid = None
+            self.clock = None
         self._publish_info()
         log.info("pipeline settings now: %s", ", ".join(
             f"{k}={v}" for k, v in config.to_dict(cfg)["pipeline"].items()
@@ -335,6 +338,7 @@ class Daemon:
             "out_hz": round(sum(s.rates[1] for s in self.sensors.values()), 2),
             "dropped": dict(sorted(self.drops.counts.items())),
             "latency_ms": pct,
+            "clock": self.clock.describe() if self.clock is not None else {},
             "rate": self.cfg.pipeline.rate,
             "method": self.cfg.pipeline.method,
             "broker": self.broker,
@@ -464,11 +468,9 @@ class Daemon:
                 socket_open = self.client.socket() is not None
                 continue
             now = time.monotonic()
-            rate = self.cfg.pipeline.rate
-            if self._grid is None:
-                self._grid = (now, 1)
-            start, k = self._grid
-            due = start + k / rate
+            if self.clock is None:
+                self.clock = Clock(self.cfg.pipeline.rate, now, self.cfg.daemon.lock_phase)
+            due = self.clock.due
             if now < due:
                 rc = mqtt.loop(self.client, min(due - now, 0.05))
                 if rc != paho.MQTT_ERR_SUCCESS:
@@ -478,8 +480,7 @@ class Daemon:
                 continue
             self.tick(now)
             service.watchdog()
-            behind = math.floor((now - start) * rate) + 1  # skip missed ticks, never burst
-            self._grid = (start, max(k + 1, behind))
+            self.clock.ticked(now)  # the next tick: missed ones skipped, never a burst
             if now >= status_due:
                 self._update_rates(max(now - rates_at, 1e-3))
                 rates_at = now

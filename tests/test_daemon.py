@@ -261,6 +261,9 @@ def test_status_tune_and_persist(broker: BrokerProcess, daemon: DaemonProcess,
     st = json.loads(r.output)
     assert st["healthy"] and st["status"]["sensors"]["k1"]["bodies"] == 2
     assert st["status"]["sensors"]["k1"]["in_hz"] > 10
+    # the output clock follows the sensor's frames (edge.core.clock; tests/test_clock.py)
+    assert st["status"]["clock"]["follows"] == "k1"
+    assert "after k1's frames" in runner.invoke(cli, ["status", *conn]).output
     r = runner.invoke(cli, ["tune", *conn, "process_noise=2.5"])
     assert r.exit_code != 0 and "admin" in r.output  # anonymous: refused, and told why
     r = runner.invoke(cli, ["tune", *admin, "process_noise=2.5", "gate=4"])

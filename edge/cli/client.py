@@ -99,6 +99,11 @@ def format_status(snap: Any, problems: list[str]) -> str:
     lat = st.get("latency_ms") or {}
     if lat:
         lines.append(f"  latency    p50 {lat.get('p50')} ms, p99 {lat.get('p99')} ms")
+    clock = st.get("clock") or {}
+    if clock.get("follows"):
+        lines.append(f"  clock      ticks {clock.get('after_ms')} ms after {clock['follows']}'s "
+                     f"frames (spread {clock.get('spread_ms')} ms), "
+                     + ("locked" if clock.get("locked") else "not locked: a fixed grid"))
     drops = st.get("dropped") or {}
     lines.append("  dropped    " + (", ".join(f"{k} {v}" for k, v in drops.items()) or "none"))
     for name, s in (st.get("sensors") or {}).items():
