@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -137,3 +137,62 @@ def test_a_record_line_is_what_json_dumps_writes(t: float, topic: str, payload: 
     rec = recording.Record(t, topic, "SKEL/1 seq=1 t=0\n" + payload)
     assert rec.to_json() == json.dumps({"t": round(rec.t, 6), "topic": rec.topic,
                                         "payload": rec.payload}, separators=(",", ":"))
+
+
+def test_a_recording_in_time_order_streams_through_edge_clean(tmp_path: Path) -> None:
+    """A recording in time order (as ``edge record`` writes) is cleaned as it is read: the
+    first corrected frames come out after a handful of raw ones, never after the whole file
+    (an hour of six people is over a gigabyte as records); one out of order is sorted first,
+    with the same output, and a record whose time is not finite is a bad line, named."""
+    from edge import config
+    from edge.core import clean
+
+    raw = [recording.Record(0.05 + k / 30.0, RAW, frame.serialize(f).decode("ascii"))
+           for k, f in enumerate(_frames(90))]
+    path = tmp_path / "in.jsonl"
+    path.write_text("".join(r.to_json() + "\n" for r in raw))
+    assert recording.in_order(path)
+    pulled = 0
+
+    def lazily() -> Iterator[recording.Record]:
+        nonlocal pulled
+        for r in recording.read(path):
+            pulled += 1
+            yield r
+
+    out = clean.run(lazily(), config.Config(), ordered=True)
+    first = next(out)
+    assert pulled <= 3 and first.topic == OUT  # taken as it comes, not drained to be sorted
+    streamed = [first, *out]
+    again = list(reversed(list(recording.read(path))))  # the same records, sorted first
+    assert streamed == list(clean.run(again, config.Config()))
+    # out of order: edge clean sorts it first, and writes the same file
+    shuffled = tmp_path / "shuffled.jsonl"
+    shuffled.write_text("".join(r.to_json() + "\n" for r in raw[45:] + raw[:45]))
+    assert not recording.in_order(shuffled)
+    runner = CliRunner()
+    for src in (path, shuffled):
+        r = runner.invoke(cli, ["clean", str(src), str(tmp_path / f"{src.stem}.out")])
+        assert r.exit_code == 0, r.output
+    assert (tmp_path / "in.out").read_bytes() == (tmp_path / "shuffled.out").read_bytes()
+    assert (tmp_path / "in.out").read_text().splitlines() == [r.to_json() for r in streamed]
+    # a time that is not a finite number: that line is named and skipped, the rest cleaned
+    bad = tmp_path / "nan.jsonl"
+    lines = path.read_text().splitlines(True)
+    lines[10] = '{"t":NaN' + lines[10][lines[10].index(","):]
+    bad.write_text("".join(lines))
+    r = runner.invoke(cli, ["clean", str(bad), str(tmp_path / "nan.out")])
+    assert r.exit_code == 0 and "nan.jsonl:11: t must be a finite number" in r.output
+    assert "89 raw frames in" in r.output
+    # a file that changes between the check and the read is refused, not mis-ordered
+    with pytest.raises(RecordingError, match="out of time order"):
+        list(clean.run(again, config.Config(), ordered=True))
+
+
+
+def _frames(n: int) -> list[frame.Frame]:
+    """``n`` frames of the stand-in's two people at 30 Hz."""
+    from edge.sensors import standin
+
+    people = standin.StandIn(2)
+    return [people.frame_at(k / 30.0) for k in range(n)]

@@ -41,8 +41,11 @@ def clean(ctx: click.Context, src: str, dst: str, rate: float | None, method: st
     stats = cleaning.Stats()
     errors: list[str] = []
     try:
-        records = list(recording.read(src, errors=errors))
-        out = cleaning.run(records, cfg, stats)
+        # a recording in time order (edge record writes them so) streams through, in constant
+        # memory; another is read whole and sorted first
+        ordered = recording.in_order(src)
+        records = recording.read(src, errors=errors)
+        out = cleaning.run(records if ordered else list(records), cfg, stats, ordered=ordered)
         if smooth:
             from edge.core import offline
 

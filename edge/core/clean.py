@@ -26,7 +26,7 @@ from edge.core import frame, fuse, sanity, topology
 from edge.core.pipeline import SensorPipeline
 from edge.core.recording import Record
 from edge.core.topology import Topology
-from edge.errors import FrameError
+from edge.errors import FrameError, RecordingError
 
 
 class SensorFilter(Protocol):
@@ -72,8 +72,10 @@ def sensor_of(topic: str, prefix: str) -> str | None:
 
 
 def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = None,
-        make: Callable[[Topology], SensorFilter] | None = None) -> Iterator[Record]:
-    """Yield corrected records for ``records`` (sorted by time first if they are not).
+        make: Callable[[Topology], SensorFilter] | None = None,
+        ordered: bool = False) -> Iterator[Record]:
+    """Yield corrected records for ``records`` (sorted by time first, stably; with ``ordered``
+    they already are, and are taken as they come, never held: a recording read lazily).
 
     ``make(topology)`` builds each sensor's filter: edge's pipeline by default, a baseline in
     ``edge eval`` — the same grid and the same push/tick order for every method."""
@@ -81,7 +83,8 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
     pc, dc = cfg.pipeline, cfg.daemon
     rate = pc.rate
     sensors: dict[str, Sensor] = {}
-    raw = sorted(records, key=lambda r: r.t)
+    raw = records if ordered else sorted(records, key=lambda r: r.t)
+    last = -math.inf
     fusion = fuse.Fusion(cfg) if cfg.fusion.enabled and make is None else None
 
     def emit_until(limit: float, inclusive: bool) -> Iterator[Record]:
@@ -100,6 +103,9 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
                              frame.serialize(out).decode("ascii"))
 
     for rec in raw:
+        if ordered and rec.t < last:
+            raise RecordingError(f"records out of time order at t={rec.t}")
+        last = rec.t
         name = sensor_of(rec.topic, dc.raw_prefix)
         if name is None:
             continue
@@ -135,7 +141,7 @@ def run(records: Iterable[Record], cfg: config.Config, stats: Stats | None = Non
                 # on the reference's grid, from its next tick on
                 sensors[fname] = Sensor(fuse.FusedOutput(fusion), fusion.topo, ref.anchor,
                                         max(ref.k, ref.first_at(rec.t, rate)))
-    end = (raw[-1].t if raw else 0.0) + pc.timeout + 2.0 / rate
+    end = (last if math.isfinite(last) else 0.0) + pc.timeout + 2.0 / rate
     yield from emit_until(end, inclusive=True)
     if fusion is not None:
         stats.errors += fusion_notes(fusion)

@@ -66,8 +66,8 @@ def parse_line(line: str, where: str) -> Record:
     if not isinstance(obj, dict):
         raise RecordingError(f"{where}: expected an object with t, topic, payload")
     t, topic, payload = obj.get("t"), obj.get("topic"), obj.get("payload")
-    if not isinstance(t, (int, float)) or isinstance(t, bool):
-        raise RecordingError(f"{where}: t must be a number, got {t!r}")
+    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+        raise RecordingError(f"{where}: t must be a finite number, got {t!r}")
     if not isinstance(topic, str) or not isinstance(payload, str):
         raise RecordingError(f"{where}: topic and payload must be strings")
     return Record(float(t), topic, payload)
@@ -97,6 +97,36 @@ def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Itera
                 if errors is None:
                     raise
                 errors.append(str(exc))
+
+
+def in_order(path: str | os.PathLike[str]) -> bool:
+    """Whether the file's records come in time order (ties in file order), so ``read`` can feed
+    them to ``edge clean`` as they come instead of holding the whole recording to sort it (an
+    hour of six people at 30 Hz is over a gigabyte as records). One quick pass: the time of a
+    line as edge writes it is read from its ``{"t":`` prefix, any other line is decoded; bad
+    lines are left to ``read`` to report."""
+    last = -math.inf
+    try:
+        fh = open(path, encoding="utf-8")  # noqa: SIM115 - closed by the with below
+    except OSError as exc:
+        raise RecordingError(f"{path}: {exc.strerror}") from None
+    with fh:
+        for line in fh:
+            t: object = None
+            if line.startswith('{"t":'):
+                with contextlib.suppress(ValueError):
+                    t = float(line[5:line.index(",", 5)])
+            if t is None:
+                try:
+                    obj = json.loads(line)
+                except ValueError:
+                    continue
+                t = obj.get("t") if isinstance(obj, dict) else None
+            if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t):
+                if t < last:
+                    return False
+                last = t
+    return True
 
 
 class Writer:
