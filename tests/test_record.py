@@ -189,7 +189,6 @@ def test_a_recording_in_time_order_streams_through_edge_clean(tmp_path: Path) ->
         list(clean.run(again, config.Config(), ordered=True))
 
 
-
 def _frames(n: int) -> list[frame.Frame]:
     """``n`` frames of the stand-in's two people at 30 Hz."""
     from edge.sensors import standin

@@ -11,10 +11,11 @@ decided whether subscribers saw every frame 1 ms or 17 ms after it came.
 the unit circle, exponentially weighted (``ALPHA``). Where they keep a phase — the weighted mean's
 length R is at least ``LOCK_R``: a sensor at the output rate or at a whole fraction of it (60,
 30, 20, 15 Hz into 60), over a network that jitters by less than a few ms — every tick moves by
-at most ``SLEW`` of a period towards ``MARGIN`` plus twice the arrivals' spread after their mean
-phase, so each frame goes out with the tick just after it. Where they keep none (25 Hz into 60,
-or arrivals that jitter by a period), nothing moves: the ticks stay steady at the output rate
-whatever the input does, and a tick is never more than ``SLEW`` of a period early or late.
+at most ``SLEW`` of a period towards ``MARGIN`` plus ``WIDTH`` times the arrivals' circular
+spread after their mean phase, so each frame goes out with the tick just after it. Where they
+keep none (25 Hz into 60, or arrivals that jitter by a period), nothing moves: the ticks stay
+steady at the output rate whatever the input does, and a tick is never more than ``SLEW`` of a
+period early or late.
 
 The clock follows the first sensor it hears, and another only once that one has been silent
 for ``QUIET`` s (several sensors rarely share a phase; the others' frames wait as before).
@@ -46,6 +47,8 @@ class Clock:
         self.last = -math.inf  # its newest arrival
         self.n = 0
         self.c = self.s = self.w = 0.0  # Σ-weighted cos, sin of the phases, and the weights
+        # the arrivals' circular standard deviation (s) up to which the ticks follow them
+        self.sd_max = math.sqrt(-2.0 * math.log(LOCK_R)) / (2.0 * math.pi) * self.period
 
     @property
     def due(self) -> float:
@@ -87,21 +90,23 @@ class Clock:
 
     def locked(self) -> bool:
         """Whether the followed sensor's arrivals keep a phase the ticks follow."""
+        return self._phase() is not None
+
+    def _phase(self) -> tuple[float, float] | None:
+        """``spread()`` where the arrivals keep a phase (σ ≤ ``sd_max``), else None."""
         sp = self.spread()
-        return sp is not None and sp[1] <= self._sd_max()
+        return sp if sp is not None and sp[1] <= self.sd_max else None
 
     def after(self) -> float | None:
         """s from the arrivals' mean phase to the next tick, in [0, period) (None: no phase)."""
         sp = self.spread()
         return None if sp is None else (self.shift - sp[0]) % self.period
 
-    def _sd_max(self) -> float:
-        return math.sqrt(-2.0 * math.log(LOCK_R)) / (2.0 * math.pi) * self.period
-
     def _step(self) -> float:
-        """The move of the next tick, s: towards MARGIN + 2σ after the arrivals' mean phase."""
-        sp = self.spread()
-        if sp is None or sp[1] > self._sd_max():
+        """The move of the next tick, s: towards MARGIN + WIDTH σ after the arrivals' mean
+        phase."""
+        sp = self._phase()
+        if sp is None:
             return 0.0
         want = sp[0] + MARGIN + WIDTH * sp[1]
         off = ((want - self.shift) / self.period + 0.5) % 1.0 - 0.5  # periods, in [−½, ½)

@@ -17,7 +17,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import IO
+from typing import IO, TypeGuard
 
 from edge.errors import RecordingError
 
@@ -66,11 +66,24 @@ def parse_line(line: str, where: str) -> Record:
     if not isinstance(obj, dict):
         raise RecordingError(f"{where}: expected an object with t, topic, payload")
     t, topic, payload = obj.get("t"), obj.get("topic"), obj.get("payload")
-    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+    if not _is_time(t):
         raise RecordingError(f"{where}: t must be a finite number, got {t!r}")
     if not isinstance(topic, str) or not isinstance(payload, str):
         raise RecordingError(f"{where}: topic and payload must be strings")
     return Record(float(t), topic, payload)
+
+
+def _is_time(t: object) -> TypeGuard[float]:
+    """A record's ``t``: a finite number (not a bool)."""
+    return isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+
+
+def _open(path: str | os.PathLike[str]) -> IO[str]:
+    """The recording at ``path`` for reading; a RecordingError naming it if it cannot be."""
+    try:
+        return open(path, encoding="utf-8")  # (the caller closes it)
+    except OSError as exc:
+        raise RecordingError(f"{path}: {exc.strerror}") from None
 
 
 def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Iterator[Record]:
@@ -79,11 +92,7 @@ def read(path: str | os.PathLike[str], errors: list[str] | None = None) -> Itera
     not a record is a write cut off by a crash (a killed process's append can end mid-line):
     it is skipped (and noted in ``errors``), as it was never a whole record."""
     name = str(path)
-    try:
-        fh = open(path, encoding="utf-8")  # noqa: SIM115 - closed by the with below
-    except OSError as exc:
-        raise RecordingError(f"{name}: {exc.strerror}") from None
-    with fh:
+    with _open(path) as fh:
         for lineno, line in enumerate(fh, start=1):
             if not line or line.isspace():  # (as "not line.strip()", without copying the line)
                 continue
@@ -106,11 +115,7 @@ def in_order(path: str | os.PathLike[str]) -> bool:
     line as edge writes it is read from its ``{"t":`` prefix, any other line is decoded; bad
     lines are left to ``read`` to report."""
     last = -math.inf
-    try:
-        fh = open(path, encoding="utf-8")  # noqa: SIM115 - closed by the with below
-    except OSError as exc:
-        raise RecordingError(f"{path}: {exc.strerror}") from None
-    with fh:
+    with _open(path) as fh:
         for line in fh:
             t: object = None
             if line.startswith('{"t":'):
@@ -122,7 +127,7 @@ def in_order(path: str | os.PathLike[str]) -> bool:
                 except ValueError:
                     continue
                 t = obj.get("t") if isinstance(obj, dict) else None
-            if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t):
+            if _is_time(t):
                 if t < last:
                     return False
                 last = t
