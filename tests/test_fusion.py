@@ -170,7 +170,7 @@ def test_labels_are_judged_by_the_joints_with_a_side_and_the_body_s_shape() -> N
     side_on = np.where(right, 1, tracked).astype(np.int8)  # the right (far) side inferred
 
     def swapped(x: np.ndarray, s: np.ndarray, was: bool = False) -> bool:
-        return fu._swapped(observe.Seen(x, s, 0.0, xyz=x), track, was)
+        return fu.geo.swapped(observe.Seen(x, s, 0.0, xyz=x), track, was)
 
     off = track - 0.2 * u  # 20 cm towards its right: its left side where the track's right is
     assert not swapped(off, side_on)
@@ -384,6 +384,46 @@ def test_a_joint_hidden_from_one_sensor_follows_the_other() -> None:
     assert float(np.mean(errs)) < 0.04
     # tracked in the fused stream as often as b tracked them
     assert float(np.mean(tracked)) > 0.95 * float(np.mean(st[:, 4:8] == T))
+
+
+def test_a_body_that_spins_round_keeps_its_left_and_right() -> None:
+    """A person who turns round between two frames (as a simulator that turns a walker at
+    the end of its path in one frame) flips the labels of every sensor that does not mirror
+    against the track, within a few frames, one of them seeing the body front- or back-on:
+    the fused track turns with the body instead of keeping those sensors swapped (with the
+    feet hidden nothing else tells, and the fused stream stayed mirrored for good). A
+    Kinect's mirroring, one sensor at a time while the body is side-on to it, is left to the
+    label test and the feet (``test_calibration_from_a_real_recording``, the sim scenes)."""
+    t, xyz, st = clip(24.0)
+    ix = topology.get().index
+    turn = 16.0
+    spun = xyz.copy()
+    after = t >= turn
+    spun[after] = xyz[after][:, MIRROR]  # turned round in one frame, the pose's mirror image
+    hidden = st.copy()
+    hidden[:, [ix["FootLeft"], ix["FootRight"]]] = 1  # the feet only inferred: they tell nothing
+    recs = (stream("a", t, spun, hidden, seed=30)
+            + stream("b", t, spun, hidden, pose=B_POSE, clock=7.0, seed=31))
+    left = [ix[j] for j in topology.get().joints if "Left" in j]
+    right = MIRROR[left]
+    near, crossed = [], []
+    for tau, fr in fused_track(list(clean.run(recs, CFG))):
+        if fr.bodies and fr.bodies[0].xyz is not None and tau > turn + 1.0:
+            k = min(round(fr.t / t[1]), len(t) - 1)
+            x = fr.bodies[0].xyz
+            near.append(np.linalg.norm(x[left] - spun[k, left], axis=-1).mean())
+            crossed.append(np.linalg.norm(x[left] - spun[k, right], axis=-1).mean())
+    assert len(near) > 100
+    assert float(np.mean(near)) < 0.05 < float(np.mean(crossed))
+    # the rule itself: every linked sensor within the window, one of them frontal
+    tr = observe.Track(links={"a": "1", "b": "2"})
+    assert not tr.turned("a", 10.0, 0.9)  # b has not flipped
+    assert tr.turned("b", 10.1, 0.1)  # both within 0.2 s, a seeing the body front-on
+    tr = observe.Track(links={"a": "1", "b": "2"})
+    assert not tr.turned("a", 10.0, 0.1)
+    assert not tr.turned("b", 10.1, 0.2)  # both side-on: Kinects mirroring, not a turn
+    assert not tr.turned("a", 10.5, 0.9)  # b's flip is too old
+    assert tr.turned("b", 10.6, 0.1) and not tr.flips  # used up
 
 
 def restored(fu: fuse.Fusion, pose: Pose) -> None:

@@ -30,8 +30,8 @@ import numpy as np
 import numpy.typing as npt
 
 from edge import config
-from edge.core import observe, smooth, topology
-from edge.core.calibrate import Calibration, Runner, median, mirror_index
+from edge.core import observe, topology
+from edge.core.calibrate import Calibration, Runner, mirror_index
 from edge.core.fit import solve
 from edge.core.frame import Body, Frame, I, N, T
 from edge.core.observe import ALONG, Seen, Stream, Track
@@ -49,7 +49,6 @@ _WEIGHT = np.array([STATE_WEIGHT.get(c, 1e-4) for c in range(5)])  # by state co
 _RANK = np.array([2 if c == T else 1 if c == I else 0 for c in range(5)], dtype=np.int8)
 FACING_GAIN = 0.2  # per frame: how fast the facing agreement follows
 FACING_SWITCH = 0.25  # the agreement beyond which a body's labelling is taken as mirrored
-SWAP_MARGIN = 0.02  # m: a labelling must fit this much better to replace the other
 ASSOC = 0.6  # m: a body this close to a track (torso centres) joins it
 SPLIT = 0.9  # m: a linked body this far from the track's other sensors leaves it
 PAIR_GAP = 0.12  # s: reference frames further apart than this are not interpolated
@@ -68,7 +67,6 @@ class Fusion:
         self.cfg, self.runner = cfg, runner  # (runner: where calibrations solve; None: at once)
         self.topo = topo or topology.get("kinect_v2")
         self.mirror = mirror_index(self.topo)
-        self.lateral = self.mirror != np.arange(self.topo.n_joints)  # joints with a side
         self.geo = observe.Geometry(self.topo)
         self.streams: dict[str, Stream] = {}
         self.reference = cfg.fusion.reference or (cfg.fusion.sensors[0] if cfg.fusion.sensors
@@ -314,8 +312,13 @@ class Fusion:
                 continue
             # this sensor's labels against the track's (positions), then the track's own
             # labels against everyone's feet: flipped when they say the track is mirrored
+            was = tr.swap.get(s.name)
             if tr.xyz is not None:
-                tr.swap[s.name] = self._swapped(seen2, tr.xyz, tr.swap.get(s.name, False))
+                tr.swap[s.name] = self.geo.swapped(seen2, tr.xyz, bool(was))
+                if (was is not None and tr.swap[s.name] != was and seen2.prev is not None
+                        and tr.turned(s.name, now, seen2.frontal)):  # the body turned
+                    tr.xyz = tr.xyz[self.mirror]
+                    tr.swap = {n: not v for n, v in tr.swap.items()}
             swap = tr.swap.setdefault(s.name, False)
             if seen2.feet > 0:
                 evidence = -seen2.agree if swap else seen2.agree
@@ -325,23 +328,6 @@ class Fusion:
                     tr.facing = -tr.facing
                     if tr.xyz is not None:
                         tr.xyz = tr.xyz[self.mirror]
-
-    def _swapped(self, seen: Seen, last: Array, was: bool) -> bool:
-        """Whether this sensor labels the body's left and right the other way round from the
-        fused track (a body seen from behind), with a margin against flapping; judged on the
-        joints with a side only (side-on, the spine's would outvote the near side's), the
-        spine's offset from the track taken out (a body that moved or glitched as a whole)."""
-        assert seen.xyz is not None
-        tracked = seen.state == T
-        ok, okm = tracked & self.lateral, tracked[self.mirror] & self.lateral
-        if np.count_nonzero(ok) < 4 or np.count_nonzero(okm) < 4:
-            return was
-        mid = tracked & ~self.lateral  # the spine: the body's offset from the track
-        shift = (seen.xyz[mid] - last[mid]).mean(axis=0) if np.count_nonzero(mid) else 0.0
-        off = np.array([seen.xyz, seen.xyz[self.mirror]]) - last - shift  # as labelled, swapped
-        dist = np.sqrt(smooth.dot(off, off))
-        d, dm = median(dist[0][ok]), median(dist[1][okm])
-        return not d < dm - SWAP_MARGIN if was else dm < d - SWAP_MARGIN
 
     def _others_centre(self, tr: Track, skip: str) -> Array | None:
         cs = [b.centre for n, bid in tr.links.items() if n != skip

@@ -13,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from edge.core import correct, smooth
-from edge.core.calibrate import Calibration, median
+from edge.core.calibrate import Calibration, median, mirror_index
 from edge.core.frame import T
 from edge.core.rigsolve import cross
 from edge.core.topology import Topology
@@ -25,6 +25,9 @@ Mask = npt.NDArray[np.bool_]
 ALONG = 1.5  # noise along a sensor's viewing ray, relative to across it
 FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
 NOISE_GAIN = 0.03  # per frame: how fast a joint's noise estimate follows
+SWAP_MARGIN = 0.02  # m: a labelling must fit this much better to replace the other
+TURN_WINDOW = 0.2  # s: every sensor's labels flipping within this is the body turning …
+FRONTAL = 0.5  # … if one of them saw it within 45° of front- or back-on (cos² > this)
 TORSO = ("SpineBase", "SpineMid", "SpineShoulder", "ShoulderLeft", "ShoulderRight", "HipLeft",
          "HipRight")
 
@@ -45,6 +48,7 @@ class Seen:
     arrived: float = 0.0
     agree: float = 0.0  # how well the labels' facing agrees with the feet's (−1…1), this frame
     feet: float = 0.0  # how much that is worth (0: the feet not seen)
+    frontal: float = 0.0  # cos² of the angle between the chest and the ray (0: not seen)
 
 
 @dataclass
@@ -81,6 +85,24 @@ class Track:
     xyz: Array | None = None  # the last fused measurement
     swap: dict[str, bool] = field(default_factory=dict)  # sensor → its left and right swapped
     facing: float = 0.0  # running agreement of the track's labels with the feet (−1…1)
+    flips: dict[str, tuple[float, float]] = field(default_factory=dict)  # sensor → its last
+    # flip of labels against the track: (receiver time, ``Seen.frontal`` then)
+
+    def turned(self, sensor: str, now: float, frontal: float) -> bool:
+        """``sensor``'s labels just flipped against the track's: has the body turned? A Kinect
+        mirrors a body as it turns side-on to it, never while the body faces it or shows it
+        its back, and never every sensor at once; a body that turns faster than the track
+        follows (a person who spins round) flips every sensor that does not mirror. So: True
+        when every linked sensor flipped within ``TURN_WINDOW`` s, one of them while the body
+        was within 45° of front- or back-on to it (``FRONTAL``); the flips are then used up."""
+        self.flips[sensor] = (now, frontal)
+        recent = [self.flips.get(n) for n in self.links]
+        if len(recent) < 2 or any(r is None or now - r[0] > TURN_WINDOW for r in recent):
+            return False
+        if max(r[1] for r in recent if r is not None) <= FRONTAL:
+            return False
+        self.flips.clear()
+        return True
 
 
 class Geometry:
@@ -95,6 +117,8 @@ class Geometry:
         self.feet = [(ix[a], ix[f]) for a, f in (("AnkleLeft", "FootLeft"),
                                                  ("AnkleRight", "FootRight"))
                      if a in ix and f in ix]
+        self.mirror = mirror_index(topo)
+        self.lateral = self.mirror != np.arange(topo.n_joints)  # joints with a side
 
     def facing(self, raw: Array, st: States) -> tuple[Array, Array]:
         """Do the labellings of K bodies (``raw`` (K,J,3), ``st`` (K,J)) look mirrored? A
@@ -121,10 +145,27 @@ class Geometry:
         agree = np.where(ok, smooth.dot(forward, feet) / np.where(ok, nf * nw, 1.0), 0.0)
         return agree, np.where(ok, seen_feet / 2.0, 0.0)
 
-    def side(self, raw: Array) -> Array:
-        """(K,J) visibility of K bodies' joints (``raw`` (K,J,3)): 1 facing the sensor (or
-        the back to it); side-on, the joints on the far side of the body count
-        ``FAR_WEIGHT``."""
+    def swapped(self, seen: Seen, last: Array, was: bool) -> bool:
+        """Whether this sensor labels the body's left and right the other way round from the
+        fused track (a body seen from behind), with a margin against flapping; judged on the
+        joints with a side only (side-on, the spine's would outvote the near side's), the
+        spine's offset from the track taken out (a body that moved or glitched as a whole)."""
+        assert seen.xyz is not None
+        tracked = seen.state == T
+        ok, okm = tracked & self.lateral, tracked[self.mirror] & self.lateral
+        if np.count_nonzero(ok) < 4 or np.count_nonzero(okm) < 4:
+            return was
+        mid = tracked & ~self.lateral  # the spine: the body's offset from the track
+        shift = (seen.xyz[mid] - last[mid]).mean(axis=0) if np.count_nonzero(mid) else 0.0
+        off = np.array([seen.xyz, seen.xyz[self.mirror]]) - last - shift  # as labelled, swapped
+        dist = np.sqrt(smooth.dot(off, off))
+        d, dm = median(dist[0][ok]), median(dist[1][okm])
+        return not d < dm - SWAP_MARGIN if was else dm < d - SWAP_MARGIN
+
+    def _chest(self, raw: Array) -> tuple[Array, Array, Array, Mask]:
+        """For K bodies (``raw`` (K,J,3)): cos² of the angle between the chest's normal and
+        the sensor's ray to the body (K,), the body's middle (K,3), the ray (K,3), and where
+        they could be told (K,)."""
         o, up = raw[:, self.origin_j], raw[:, self.up_j]
         across = raw[:, self.shoulders[1]] - raw[:, self.shoulders[0]]
         normal = cross(across, up - o)
@@ -132,7 +173,21 @@ class Geometry:
         nn, nr = np.sqrt(smooth.dot(normal, normal)), np.sqrt(smooth.dot(mid, mid))
         ok = (nn >= 1e-9) & (nr >= 1e-9)
         c2 = (smooth.dot(normal, mid) / np.where(ok, nn * nr, 1.0)) ** 2
-        ray = mid / np.where(ok, nr, 1.0)[:, None]
+        return c2, mid, mid / np.where(ok, nr, 1.0)[:, None], ok
+
+    def frontal(self, raw: Array, st: States) -> Array:
+        """(K,) how squarely K bodies face the sensor or show it their back: cos² of the
+        angle between the chest and the ray, 0 where a shoulder is not tracked (side-on, the
+        far one is hidden and its guess says nothing)."""
+        c2, _mid, _ray, ok = self._chest(raw)
+        ok &= (st[:, self.shoulders[0]] == T) & (st[:, self.shoulders[1]] == T)
+        return np.where(ok, c2, 0.0)
+
+    def side(self, raw: Array) -> Array:
+        """(K,J) visibility of K bodies' joints (``raw`` (K,J,3)): 1 facing the sensor (or
+        the back to it); side-on, the joints on the far side of the body count
+        ``FAR_WEIGHT``."""
+        c2, mid, ray, ok = self._chest(raw)
         far = smooth.dot(raw - mid[:, None, :], ray[:, None, :]) > 0.05
         far &= ok[:, None]
         out: Array = np.where(far, (c2 + (1.0 - c2) * FAR_WEIGHT)[:, None], 1.0)
@@ -199,6 +254,7 @@ def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float
         noise(var, _stacked(before), _stacked(last), (raw, st, np.full(K, t)))
     side = geo.side(raw)
     agree, feet = geo.facing(raw, st)
+    frontal = geo.frontal(raw, st)
     xyz = v = None
     if to_ref is not None:
         xyz = to_ref(raw)
@@ -218,7 +274,7 @@ def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float
     for k, old in enumerate(olds):
         seen = Seen(raw[k], st[k], t, var=var[k], side=side[k], arrived=arrival,
                     prev=(old.raw, old.state, old.t) if old is not None else None,
-                    agree=float(agree[k]), feet=float(feet[k]))
+                    agree=float(agree[k]), feet=float(feet[k]), frontal=float(frontal[k]))
         if xyz is not None and v is not None:
             seen.xyz, seen.v = xyz[k], v[k]
             seen.centre = geo.centre(seen.xyz, seen.state)
