@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import paho.mqtt.client as paho
@@ -74,35 +74,40 @@ def shift(payload: str, dseq: int, dt: float) -> str:
             + payload[m.end():])
 
 
-def replay(cfg: config.Mqtt, records: Sequence[Record], speed: float, loop: bool,
+def replay(cfg: config.Mqtt, records: Callable[[], Iterable[Record]], speed: float, loop: bool,
            stop: threading.Event, on_sent: Callable[[int], None] | None = None) -> int:
-    """Publish ``records`` on their topics at their recorded pace; returns messages sent."""
-    if not records:
-        return 0
-    client = _connect(cfg, "replay", 5.0)
-    t0 = records[0].t
-    span = records[-1].t - t0 + 1.0 / 30.0
-    sent, passes = 0, 0
-    start = time.monotonic()
+    """Publish the records ``records()`` yields on their topics at their recorded pace;
+    returns messages sent. ``records`` is called again for every pass of a loop, so a
+    recording is read as it is published, never held whole (an hour of six people is over a
+    gigabyte as records)."""
+    client: paho.Client | None = None
+    t0 = start = offset = 0.0
+    sent = passes = 0
     try:
         while not stop.is_set():
-            offset = passes * span
-            for rec in records:
+            last = None
+            for rec in records():
+                if client is None:  # (nothing to send: no connection)
+                    client = _connect(cfg, "replay", 5.0)
+                    t0, start = rec.t, time.monotonic()
                 due = start + (rec.t - t0 + offset) / speed
                 if stop.wait(max(0.0, due - time.monotonic())):
                     break
                 payload = shift(rec.payload, passes * 1_000_000, offset) if passes else rec.payload
                 client.publish(rec.topic, payload, qos=0)
                 sent += 1
+                last = rec.t
                 if on_sent:
                     on_sent(sent)
-            passes += 1
-            if not loop:
+            if last is None or not loop:
                 break
+            passes += 1
+            offset = passes * (last - t0 + 1.0 / 30.0)  # every pass spans the same
     finally:
-        time.sleep(0.1)  # let the last publishes leave
-        client.loop_stop()
-        client.disconnect()
+        if client is not None:
+            time.sleep(0.1)  # let the last publishes leave
+            client.loop_stop()
+            client.disconnect()
     return sent
 
 

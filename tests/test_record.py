@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from conftest import PASSWORD, BrokerProcess, PahoClient
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_daemon import OUT, RAW, Publisher, start_daemon, wait_for
+from test_daemon import OUT, RAW, Publisher, messages, start_daemon, wait_for
 
 from edge.cli import cli
 from edge.core import frame, recording
@@ -82,6 +82,40 @@ def test_record_clean_matches_live_and_replay_drives_the_daemon(
         assert result and getattr(result[0], "exit_code", 1) == 0
     finally:
         d.stop()
+
+
+def test_replay_reads_a_recording_as_it_sends_it(
+        amqtt_broker: BrokerProcess, mqtt_client: Callable[..., PahoClient]) -> None:
+    """``edge replay`` sends each record as it reads it: the next record is not read until the
+    one before is on the broker (a recording is never held whole, so an hour of it replays
+    on a Pi), and a loop reads the file again, its frames moved on in ``seq`` and ``t``."""
+    from edge import config
+    from edge import record as rec
+
+    sub, out = mqtt_client(amqtt_broker), mqtt_client(amqtt_broker)
+    sub.subscribe(RAW)
+    out.subscribe(RAW)
+    recs = [recording.Record(0.05 * k, RAW, f"SKEL/1 seq={k} t={0.05 * k:.6f}\nbody 1 lost\n")
+            for k in range(3)]
+
+    def source() -> Iterator[recording.Record]:
+        for k, r in enumerate(recs):
+            if k:  # (a replay that read ahead would wait here for a message never sent)
+                wait_for(sub, RAW, timeout=10)
+            yield r
+
+    stop = threading.Event()
+    mq = config.Mqtt(host=amqtt_broker.host, port=amqtt_broker.port, username="k1",
+                     password=PASSWORD)
+    n = rec.replay(mq, source, 4.0, True, stop, lambda k: k >= 6 and stop.set())
+    assert n == 6
+    got = [frame.parse(p) for _, p in zip(range(6), (p for _, p in messages(out, 10, RAW)),
+                                          strict=False)]
+    span = 0.1 + 1.0 / 30.0
+    assert [(f.seq, round(f.t, 4)) for f in got] == [
+        (0, 0.0), (1, 0.05), (2, 0.1),
+        (1_000_000, round(span, 4)), (1_000_001, round(span + 0.05, 4)),
+        (1_000_002, round(span + 0.1, 4))]
 
 
 def test_record_is_whole_lines_when_interrupted(tmp_path: Path) -> None:

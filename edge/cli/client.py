@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import click
@@ -227,13 +228,16 @@ def replay(ctx: click.Context, mqtt_host: str | None, mqtt_port: int | None, use
 
     cfg = client_config(ctx, mqtt_host, mqtt_port, user, password)
     prefix = topic_filter or f"{cfg.daemon.raw_prefix}/"
+
+    def records() -> Iterator[recording.Record]:  # read as they are sent, again every pass
+        return (r for r in recording.read(src) if r.topic.startswith(prefix))
+
     try:
-        records = [r for r in recording.read(src) if r.topic.startswith(prefix)]
-    except EdgeError as exc:
+        total = sum(1 for _ in records())  # (one pass to count them, and to find a bad line
+    except EdgeError as exc:  # before anything is sent)
         raise click.ClickException(str(exc)) from None
     stop = threading.Event()
     supervise.install_signals(stop)
-    total = len(records)
     with click.progressbar(length=total, label=f"replay {src}", file=sys.stderr) as bar:
         last = [0]
 
