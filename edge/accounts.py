@@ -323,7 +323,17 @@ def admin_config(cfg: config.Config) -> config.Config:
         return cfg
     if account is None or not users.verify(login[1], account.hash):
         return cfg
+    _FOUND.add(login)
     return with_login(cfg, login)
+
+
+_FOUND: set[tuple[str, str]] = set()  # the logins ``admin_config`` found on the box
+
+
+def found(cfg: config.Mqtt) -> bool:
+    """Is ``cfg``'s login one ``admin_config`` found on the box, not one the user gave? (A
+    broker that refuses it is not this box's: the command goes on anonymously.)"""
+    return (cfg.username, cfg.password) in _FOUND
 
 
 def missing_admin(cfg: config.Config) -> str:

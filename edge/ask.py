@@ -12,12 +12,13 @@ import json
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
+import click
 import paho.mqtt.client as paho
 
-from edge import config, mqtt
+from edge import accounts, config, mqtt
 from edge.daemon import CONTROL_TOPIC, INFO_TOPIC, STATUS_TOPIC
 from edge.errors import EdgeError
 
@@ -65,6 +66,11 @@ def _connect(cfg: config.Mqtt, role: str, timeout: float) -> paho.Client:
                           f"{timeout:g} s")
     if refused:
         client.loop_stop()
+        if cfg.username and accounts.found(cfg):  # the box's own admin login, found, not
+            # given: this broker is another one (its own accounts); go on as anyone may
+            click.echo(f"broker {cfg.host}:{cfg.port} refused this box's admin login "
+                       f"({refused[0]}): going on anonymously", err=True)
+            return _connect(replace(cfg, username="", password=""), role, timeout)
         raise UnreachableError(f"broker {cfg.host}:{cfg.port} refused the connection: {refused[0]}")
     return client
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -116,6 +117,38 @@ def test_replay_reads_a_recording_as_it_sends_it(
         (0, 0.0), (1, 0.05), (2, 0.1),
         (1_000_000, round(span, 4)), (1_000_001, round(span + 0.05, 4)),
         (1_000_002, round(span + 0.1, 4))]
+
+
+def test_a_broker_that_refuses_the_box_s_own_admin_login_is_read_anonymously(
+        amqtt_broker: BrokerProcess, tmp_path: Path) -> None:
+    """On a box with its own accounts (``edge run`` made an admin), a client command aimed at
+    another broker on the machine without ``--user`` brings the box's admin login, found by
+    itself; that broker has accounts of its own and refuses it. The command goes on as anyone
+    may (reading is zero-config) instead of failing: recording from it works."""
+    from edge import accounts, config
+
+    users_file = tmp_path / "users"
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[broker]\nusers_file = "{users_file}"\n')
+    env = {"XDG_STATE_HOME": str(tmp_path / "state")}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        setup = accounts.ensure(config.Broker(users_file=str(users_file)))
+        assert setup.admin is not None  # the box's admin, whose login the command will find
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    out = tmp_path / "r.jsonl"
+    r = CliRunner().invoke(cli, ["--config", str(cfg), "record", "--host", amqtt_broker.host,
+                                 "--port", str(amqtt_broker.port), str(out), "--duration", "1"],
+                           env=env)
+    assert r.exit_code == 0, r.output
+    assert "refused this box's admin login" in r.output
+    assert "messages recorded" in r.output
 
 
 def test_record_is_whole_lines_when_interrupted(tmp_path: Path) -> None:
