@@ -12,7 +12,7 @@ from typing import Any
 import click
 import paho.mqtt.client as paho
 
-from edge import config, mqtt
+from edge import ask, config
 from edge.core import frame
 from edge.errors import FrameError
 
@@ -68,16 +68,14 @@ def watch(cfg: config.Config, topic: str, once: bool = False, duration: float | 
             s.states = Counter(frame.LETTERS[c] for b in fr.bodies if b.state is not None
                                for c in b.state.tolist())
 
-    client = mqtt.client(cfg.mqtt, "watch")
-    client.on_message = on_message
-    client.on_connect = lambda c, *_: c.subscribe(topic, 0)
-    try:
-        client.connect(cfg.mqtt.host, cfg.mqtt.port, keepalive=cfg.mqtt.keepalive)
-    except OSError as exc:
-        click.echo(f"edge watch: cannot reach broker {cfg.mqtt.host}:{cfg.mqtt.port}: "
-                   f"{exc.strerror or exc}", err=True)
+    try:  # (a refused login is said, not a silent empty screen; the box's own admin login
+        client = ask._connect(cfg.mqtt, "watch", 5.0)  # refused elsewhere goes on anonymously)
+    except ask.UnreachableError as exc:
+        click.echo(f"edge watch: {exc}", err=True)
         return 2
-    client.loop_start()
+    client.on_message = on_message
+    client.on_connect = lambda c, *_: c.subscribe(topic, 0)  # (again after a reconnect)
+    client.subscribe(topic, 0)
     start = time.monotonic()
     shown = 0
     try:

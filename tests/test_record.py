@@ -151,6 +151,25 @@ def test_a_broker_that_refuses_the_box_s_own_admin_login_is_read_anonymously(
     assert "messages recorded" in r.output
 
 
+def test_watch_shows_a_stream_and_says_when_its_login_is_refused(
+        amqtt_broker: BrokerProcess, mqtt_client: Callable[..., PahoClient]) -> None:
+    """``edge watch --once``: the rate and bodies of a live stream; a refused login is said
+    (exit 2) instead of an empty screen."""
+    conn = ["--host", amqtt_broker.host, "--port", str(amqtt_broker.port)]
+    pub = Publisher(mqtt_client(amqtt_broker, user="k1"), bodies=2, duration=6.0)
+    try:
+        r = CliRunner().invoke(cli, ["watch", *conn, "--topic", RAW, "--once",
+                                     "--duration", "2"])
+    finally:
+        pub.close()
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if x.startswith(RAW))
+    assert "bodies 2" in line and float(line.split()[1]) > 10.0, line
+    r = CliRunner().invoke(cli, ["watch", *conn, "--user", "k1", "--password", "wrong",
+                                 "--once", "--duration", "1"])
+    assert r.exit_code == 2 and "refused" in r.output, r.output
+
+
 def test_record_is_whole_lines_when_interrupted(tmp_path: Path) -> None:
     """A writer interrupted mid-session leaves only whole, parseable lines."""
     path = tmp_path / "r.jsonl"
