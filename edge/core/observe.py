@@ -21,6 +21,7 @@ from edge.core.topology import Topology
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
 Mask = npt.NDArray[np.bool_]
+Chest = tuple[Array, Array, Array, Mask]  # ``Geometry.chest``: cos², middle, ray, told
 
 ALONG = 1.5  # noise along a sensor's viewing ray, relative to across it
 FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
@@ -162,7 +163,7 @@ class Geometry:
         d, dm = median(dist[0][ok]), median(dist[1][okm])
         return not d < dm - SWAP_MARGIN if was else dm < d - SWAP_MARGIN
 
-    def _chest(self, raw: Array) -> tuple[Array, Array, Array, Mask]:
+    def chest(self, raw: Array) -> Chest:
         """For K bodies (``raw`` (K,J,3)): cos² of the angle between the chest's normal and
         the sensor's ray to the body (K,), the body's middle (K,3), the ray (K,3), and where
         they could be told (K,)."""
@@ -175,19 +176,20 @@ class Geometry:
         c2 = (smooth.dot(normal, mid) / np.where(ok, nn * nr, 1.0)) ** 2
         return c2, mid, mid / np.where(ok, nr, 1.0)[:, None], ok
 
-    def frontal(self, raw: Array, st: States) -> Array:
+    def frontal(self, raw: Array, st: States, chest: Chest | None = None) -> Array:
         """(K,) how squarely K bodies face the sensor or show it their back: cos² of the
         angle between the chest and the ray, 0 where a shoulder is not tracked (side-on, the
-        far one is hidden and its guess says nothing)."""
-        c2, _mid, _ray, ok = self._chest(raw)
+        far one is hidden and its guess says nothing). ``chest``: ``chest(raw)``, if known."""
+        c2, _mid, _ray, ok = chest or self.chest(raw)
+        ok = ok.copy()
         ok &= (st[:, self.shoulders[0]] == T) & (st[:, self.shoulders[1]] == T)
         return np.where(ok, c2, 0.0)
 
-    def side(self, raw: Array) -> Array:
+    def side(self, raw: Array, chest: Chest | None = None) -> Array:
         """(K,J) visibility of K bodies' joints (``raw`` (K,J,3)): 1 facing the sensor (or
         the back to it); side-on, the joints on the far side of the body count
-        ``FAR_WEIGHT``."""
-        c2, mid, ray, ok = self._chest(raw)
+        ``FAR_WEIGHT``. ``chest``: ``chest(raw)``, if known."""
+        c2, mid, ray, ok = chest or self.chest(raw)
         far = smooth.dot(raw - mid[:, None, :], ray[:, None, :]) > 0.05
         far &= ok[:, None]
         out: Array = np.where(far, (c2 + (1.0 - c2) * FAR_WEIGHT)[:, None], 1.0)
@@ -252,9 +254,10 @@ def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float
         last = [(o.raw, o.state, o.t) if o is not None and o.prev is not None else h
                 for o, h in zip(olds, here, strict=True)]
         noise(var, _stacked(before), _stacked(last), (raw, st, np.full(K, t)))
-    side = geo.side(raw)
+    chest = geo.chest(raw)
+    side = geo.side(raw, chest)
     agree, feet = geo.facing(raw, st)
-    frontal = geo.frontal(raw, st)
+    frontal = geo.frontal(raw, st, chest)
     xyz = v = None
     if to_ref is not None:
         xyz = to_ref(raw)
