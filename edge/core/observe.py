@@ -91,9 +91,9 @@ class Track:
 
     def turned(self, sensor: str, now: float, frontal: float) -> bool:
         """``sensor``'s labels just flipped against the track's: has the body turned? A Kinect
-        mirrors a body as it turns side-on to it, never while the body faces it or shows it
-        its back, and never every sensor at once; a body that turns faster than the track
-        follows (a person who spins round) flips every sensor that does not mirror. So: True
+        starts or stops mirroring a body only as the body passes side-on to it, never while
+        the body faces it or shows it its back, and never every sensor at once; a body that
+        turns faster than the track follows flips every sensor that does not mirror. So: True
         when every linked sensor flipped within ``TURN_WINDOW`` s, one of them while the body
         was within 45° of front- or back-on to it (``FRONTAL``); the flips are then used up."""
         self.flips[sensor] = (now, frontal)
