@@ -307,6 +307,15 @@ def daemon_config(cfg: config.Config) -> config.Config:
     return with_login(cfg, login)
 
 
+_FOUND: set[tuple[str, str]] = set()  # the logins ``admin_config`` found on the box
+
+
+def found(cfg: config.Mqtt) -> bool:
+    """Is ``cfg``'s login one ``admin_config`` found on the box, not one the user gave? (A
+    broker that refuses it is not this box's: the command goes on anonymously.)"""
+    return (cfg.username, cfg.password) in _FOUND
+
+
 def admin_config(cfg: config.Config) -> config.Config:
     """``cfg`` with the local admin login for a client command run on the box itself, unless
     a user was given or the broker is elsewhere; unchanged when it cannot be read, or when the
@@ -325,15 +334,6 @@ def admin_config(cfg: config.Config) -> config.Config:
         return cfg
     _FOUND.add(login)
     return with_login(cfg, login)
-
-
-_FOUND: set[tuple[str, str]] = set()  # the logins ``admin_config`` found on the box
-
-
-def found(cfg: config.Mqtt) -> bool:
-    """Is ``cfg``'s login one ``admin_config`` found on the box, not one the user gave? (A
-    broker that refuses it is not this box's: the command goes on anonymously.)"""
-    return (cfg.username, cfg.password) in _FOUND
 
 
 def missing_admin(cfg: config.Config) -> str:

@@ -316,7 +316,8 @@ class Fusion:
             if tr.xyz is not None:
                 tr.swap[s.name] = self.geo.swapped(seen2, tr.xyz, bool(was))
                 if (was is not None and tr.swap[s.name] != was and seen2.prev is not None
-                        and tr.turned(s.name, now, seen2.frontal)):  # the body turned
+                        and tr.turned(s.name, now, float(self.geo.frontal(
+                            seen2.raw[None], seen2.state[None])[0]))):  # the body turned
                     tr.xyz = tr.xyz[self.mirror]
                     tr.swap = {n: not v for n, v in tr.swap.items()}
             swap = tr.swap.setdefault(s.name, False)

@@ -21,7 +21,6 @@ from edge.core.topology import Topology
 Array = npt.NDArray[np.float64]
 States = npt.NDArray[np.int8]
 Mask = npt.NDArray[np.bool_]
-Chest = tuple[Array, Array, Array, Mask]  # ``Geometry.chest``: cos², middle, ray, told
 
 ALONG = 1.5  # noise along a sensor's viewing ray, relative to across it
 FAR_WEIGHT = 0.3  # weight of a joint on the far side of a body seen side-on
@@ -49,7 +48,6 @@ class Seen:
     arrived: float = 0.0
     agree: float = 0.0  # how well the labels' facing agrees with the feet's (−1…1), this frame
     feet: float = 0.0  # how much that is worth (0: the feet not seen)
-    frontal: float = 0.0  # cos² of the angle between the chest and the ray (0: not seen)
 
 
 @dataclass
@@ -87,7 +85,7 @@ class Track:
     swap: dict[str, bool] = field(default_factory=dict)  # sensor → its left and right swapped
     facing: float = 0.0  # running agreement of the track's labels with the feet (−1…1)
     flips: dict[str, tuple[float, float]] = field(default_factory=dict)  # sensor → its last
-    # flip of labels against the track: (receiver time, ``Seen.frontal`` then)
+    # flip of labels against the track: (receiver time, ``Geometry.frontal`` then)
 
     def turned(self, sensor: str, now: float, frontal: float) -> bool:
         """``sensor``'s labels just flipped against the track's: has the body turned? A Kinect
@@ -163,7 +161,7 @@ class Geometry:
         d, dm = median(dist[0][ok]), median(dist[1][okm])
         return not d < dm - SWAP_MARGIN if was else dm < d - SWAP_MARGIN
 
-    def chest(self, raw: Array) -> Chest:
+    def _chest(self, raw: Array) -> tuple[Array, Array, Array, Mask]:
         """For K bodies (``raw`` (K,J,3)): cos² of the angle between the chest's normal and
         the sensor's ray to the body (K,), the body's middle (K,3), the ray (K,3), and where
         they could be told (K,)."""
@@ -176,20 +174,19 @@ class Geometry:
         c2 = (smooth.dot(normal, mid) / np.where(ok, nn * nr, 1.0)) ** 2
         return c2, mid, mid / np.where(ok, nr, 1.0)[:, None], ok
 
-    def frontal(self, raw: Array, st: States, chest: Chest | None = None) -> Array:
+    def frontal(self, raw: Array, st: States) -> Array:
         """(K,) how squarely K bodies face the sensor or show it their back: cos² of the
         angle between the chest and the ray, 0 where a shoulder is not tracked (side-on, the
-        far one is hidden and its guess says nothing). ``chest``: ``chest(raw)``, if known."""
-        c2, _mid, _ray, ok = chest or self.chest(raw)
-        ok = ok.copy()
+        far one is hidden and its guess says nothing)."""
+        c2, _mid, _ray, ok = self._chest(raw)
         ok &= (st[:, self.shoulders[0]] == T) & (st[:, self.shoulders[1]] == T)
         return np.where(ok, c2, 0.0)
 
-    def side(self, raw: Array, chest: Chest | None = None) -> Array:
+    def side(self, raw: Array) -> Array:
         """(K,J) visibility of K bodies' joints (``raw`` (K,J,3)): 1 facing the sensor (or
         the back to it); side-on, the joints on the far side of the body count
-        ``FAR_WEIGHT``. ``chest``: ``chest(raw)``, if known."""
-        c2, mid, ray, ok = chest or self.chest(raw)
+        ``FAR_WEIGHT``."""
+        c2, mid, ray, ok = self._chest(raw)
         far = smooth.dot(raw - mid[:, None, :], ray[:, None, :]) > 0.05
         far &= ok[:, None]
         out: Array = np.where(far, (c2 + (1.0 - c2) * FAR_WEIGHT)[:, None], 1.0)
@@ -254,10 +251,8 @@ def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float
         last = [(o.raw, o.state, o.t) if o is not None and o.prev is not None else h
                 for o, h in zip(olds, here, strict=True)]
         noise(var, _stacked(before), _stacked(last), (raw, st, np.full(K, t)))
-    chest = geo.chest(raw)
-    side = geo.side(raw, chest)
+    side = geo.side(raw)
     agree, feet = geo.facing(raw, st)
-    frontal = geo.frontal(raw, st, chest)
     xyz = v = None
     if to_ref is not None:
         xyz = to_ref(raw)
@@ -277,7 +272,7 @@ def see(geo: Geometry, olds: list[Seen | None], raw: Array, st: States, t: float
     for k, old in enumerate(olds):
         seen = Seen(raw[k], st[k], t, var=var[k], side=side[k], arrived=arrival,
                     prev=(old.raw, old.state, old.t) if old is not None else None,
-                    agree=float(agree[k]), feet=float(feet[k]), frontal=float(frontal[k]))
+                    agree=float(agree[k]), feet=float(feet[k]))
         if xyz is not None and v is not None:
             seen.xyz, seen.v = xyz[k], v[k]
             seen.centre = geo.centre(seen.xyz, seen.state)
